@@ -725,11 +725,34 @@ def _drain(q, acq, frame_writer, solver, tracker, fixes, recorder, stats, result
 
 # ------------------------------------------------------------------------------ front doors
 def run_twin_session(out, *, seed: int = 1, config: RunConfig | None = None, device=None, budget=None, clock: str = "fast",
-                     faults=None, bias="paper", view=None, **kwargs) -> RunResult:
-    """A session from the paper's field twin (:func:`field_twin`), its truth recorded."""
+                     faults=None, bias="paper", view=None, calibration=None, **kwargs) -> RunResult:
+    """A session from the paper's field twin (:func:`field_twin`), its truth recorded.
+
+    calibration: a calibrated device (Device or file, e.g. from
+    :func:`field.calibration_night.calibrate_field_head`) to solve with instead of the nominal
+    one; the twin's head and world stay those of ``device`` and ``seed``."""
     twin = field_twin(seed, device=device, budget=budget, clock=clock, faults=faults, bias=bias)
-    return run_session(twin.devices(), out, device=twin.nominal, config=config, site=twin.site_info(),
-                       reference=twin.reference_info(), truth_source=twin, view=view, **kwargs)
+    solve_with, device_file = solving_device(twin.nominal, calibration)
+    return run_session(twin.devices(), out, device=solve_with, device_file=device_file, config=config,
+                       site=twin.site_info(), reference=twin.reference_info(), truth_source=twin, view=view, **kwargs)
+
+
+def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]:
+    """The device a session is solved with: ``head`` itself, or its ``calibration`` (a Device or
+    device file) when given, checked to describe the same cameras (names, order, detector
+    size). Returns (device, its file or None); InputError naming the file otherwise."""
+    from hil.device import load_device
+    from hil.errors import InputError
+
+    if calibration is None:
+        return head, None
+    path = None if isinstance(calibration, Device) else Path(calibration)
+    cal = calibration if path is None else load_device(path)
+    want = [(c.name, c.width, c.height) for c in head.cameras]
+    got = [(c.name, c.width, c.height) for c in cal.cameras]
+    if got != want:
+        raise InputError(f"the calibration describes cameras {got}, the head has {want}", file=path)
+    return cal, path
 
 
 def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None) -> dict:

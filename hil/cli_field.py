@@ -4,6 +4,8 @@ Wired into the ``hil`` command as ``app.add_typer(field_app, name="field")``::
 
     hil field run --out night-01                       # the paper's field twin, four positions
     hil field run --device head.toml --out night-01    # the real head of the device file
+    hil field calibrate --out cal                      # the twin's head calibrated on a surveyed pillar
+    hil field run --calibration cal/calibrated.toml --out night-02   # ... and solved with it
     hil field replay night-01 --device calibrated.toml
     hil field report night-01
 
@@ -83,6 +85,9 @@ def run(
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file (default: the paper's nominal head)."),
     mock: bool = typer.Option(False, "--mock", help="Use the digital twin even if the device file has [connections]."),
+    calibration: Optional[Path] = typer.Option(
+        None, "--calibration", help="Solve with this calibrated device file ('hil field calibrate', 'hil calibrate solve'); "
+                                    "the head (its connections, or the twin's world) stays that of --device."),
     samples: int = typer.Option(1000, "--samples", help="Number of samples (shared out over the plan's positions)."),
     rate: float = typer.Option(1.0, "--rate", help="Samples per second of the devices' clock (Hz)."),
     plan: Optional[str] = typer.Option(None, "--plan", help="single, reversal, four-position (default) or a plan file."),
@@ -107,7 +112,7 @@ def run(
 ):
     """Take, solve and record a field session (Ctrl-C ends it cleanly with its summary)."""
     from field.console import LiveView
-    from field.runner import RunConfig, field_twin, run_session
+    from field.runner import RunConfig, field_twin, run_session, solving_device
     from hil.device import load_device
     from mocks.twin import Faults, select_devices
 
@@ -125,18 +130,21 @@ def run(
                 raise ValueError(f"--clock must be fast or realtime, got {clock!r}")
             twin = field_twin(seed, device=dev, budget=budget, clock=clock, faults=Faults.from_dict(parse_faults(fault)),
                               bias=parse_bias(bias))
-            console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias})")
-            result = run_session(twin.devices(), out_dir, device=twin.nominal, config=config, site=twin.site_info(),
-                                 reference=twin.reference_info(), truth_source=twin, view=view)
+            solve_with, solve_file = solving_device(twin.nominal, calibration)
+            console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias}); "
+                          f"solving with {solve_file or 'the nominal device'}", highlight=False)
+            result = run_session(twin.devices(), out_dir, device=solve_with, device_file=solve_file, config=config,
+                                 site=twin.site_info(), reference=twin.reference_info(), truth_source=twin, view=view)
         else:
             devices, _ = select_devices(dev, mock=False)
+            solve_with, solve_file = solving_device(dev, calibration)
             site_obj = None if site is None else {"lat_deg": site[0], "lon_deg": site[1], "height_m": site[2],
                                                   **({"dov_arcsec": list(dov)} if dov else {})}
             ref = None if reference_azimuth is None else {"azimuth_deg": reference_azimuth, "kind": "geodetic"}
             devices.connect()
             try:
-                result = run_session(devices, out_dir, device=dev, device_file=device, config=config, site=site_obj,
-                                     reference=ref, view=view)
+                result = run_session(devices, out_dir, device=solve_with, device_file=solve_file or device,
+                                     config=config, site=site_obj, reference=ref, view=view)
             finally:
                 devices.close()
     except KeyboardInterrupt:
@@ -155,6 +163,68 @@ def run(
     if result.stopped:
         console.print(f"[red]session stopped early:[/] {result.stopped}")
         raise typer.Exit(1)
+
+
+@field_app.command("calibrate")
+def calibrate(
+    out_dir: Path = typer.Option(..., "--out", help="Folder for the calibration session, calibrated.toml and its fit."),
+    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's nominal head)."),
+    seed: int = typer.Option(1, "--seed", help="Seed of the field twin whose head is calibrated."),
+    budget: Optional[Path] = typer.Option(None, "--budget", help="Error budget TOML (default: Table 1)."),
+    bias: str = typer.Option("paper", "--bias", help="The head's inclinometer bias: paper, drawn or RHO,TAU arcsec."),
+    positions: int = typer.Option(8, "--positions", min=2, help="Turntable positions (each angle with its reversal)."),
+    frames: int = typer.Option(10, "--frames", min=1, help="Frames per position."),
+    crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a calibration session already in --out."),
+    json_out: bool = typer.Option(False, "--json", help="Print the calibration night's record as JSON."),
+):
+    """Twin only: the calibration night of the field twin's head on a surveyed pillar, solved with the
+    reference gauge; then 'hil field run --mock --calibration OUT/calibrated.toml'."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from calibration.plan import make_plan
+    from field.calibration_night import calibrate_field_head
+
+    try:
+        plan = make_plan(positions, frames)
+        console.print(f"calibration night of the field twin's head (seed {seed}) on the surveyed pillar: "
+                      f"{plan.total_frames} samples", highlight=False)
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeRemainingColumn(), console=console, transient=True) as bar:
+            task = bar.add_task("capture", total=plan.total_frames)
+
+            def captured(done, total, line, stars):
+                bar.update(task, completed=done, total=total,
+                           description=f"capture {line.get('plan_turntable_deg', 0):7.2f} deg")
+
+            def fitting(stage, done, total):
+                bar.update(task, description=stage)
+
+            night = calibrate_field_head(out_dir, seed=seed, device=load_or_none(device), budget=budget,
+                                         bias=parse_bias(bias), plan=plan, crossval=crossval, overwrite=overwrite,
+                                         capture_progress=captured, fit_progress=fitting)
+    except (HilError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    record = night.summary()
+    if json_out:
+        sys.stdout.write(json.dumps(record) + "\n")
+        return
+    t = record["truth"]
+    out.print(f"{record['capture']}", highlight=False)
+    out.print(f"gauge {record['gauge']}; turntable zero +- {record['turntable_zero_sigma_arcsec']:.2f}\"", highlight=False)
+    out.print(f"against the twin's true head: turn about Z_B {t['nominal_vs_true_arcsec']['azimuth']:+.2f}\" nominal, "
+              f"{t['calibrated_vs_true_arcsec']['azimuth']:+.2f}\" calibrated; inclinometer bias error "
+              f"({t['bias_error_arcsec'][0]:+.2f}\", {t['bias_error_arcsec'][1]:+.2f}\")", highlight=False)
+    for w in record["warnings"]:
+        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    out.print(f"wrote {night.device_file}; next: hil field run --mock --seed {seed} --calibration {night.device_file} "
+              f"--out SESSION", highlight=False)
+
+
+def load_or_none(path: Optional[Path]):
+    from hil.device import load_device
+
+    return load_device(path) if path else None
 
 
 @field_app.command("replay")

@@ -10,3 +10,15 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 warnings.filterwarnings("ignore", message=".*finals2000A.all has expired.*")
 
 pytest_plugins = ["hil.check.pytest_plugin"]
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def field_calibration(tmp_path_factory):
+    """The calibration night of the field twin's head, seed 1 (field.calibration_night), with
+    the default plan (80 samples) and no cross-validation: shared by the field tests."""
+    from field.calibration_night import calibrate_field_head
+
+    return calibrate_field_head(tmp_path_factory.mktemp("calibration-night"), seed=1, crossval=False)

@@ -55,10 +55,12 @@ def assert_recording_matches(folder, rec: dict, n_samples: int | None = None) ->
 
 
 @pytest.mark.timeout(300)
-def test_thousand_samples_as_fast_as_possible(tmp_path):
+def test_thousand_samples_as_fast_as_possible(tmp_path, field_calibration):
     out = tmp_path / "night"
     t0 = time.perf_counter()
-    res = run_twin_session(out, seed=1)  # the defaults: 1000 samples, four positions, the paper's world
+    # the suite's plan: the head calibrated on the pillar (conftest), then the defaults: 1000
+    # samples, four positions, the paper's world
+    res = run_twin_session(out, seed=1, calibration=field_calibration.device_file)
     wall = time.perf_counter() - t0
     print(f"\n1000-sample session: {wall:.1f} s wall (run {res.elapsed_s:.1f} s), "
           f"recording {(out / 'session.rrd').stat().st_size / 1e6:.1f} MB")
@@ -76,15 +78,17 @@ def test_thousand_samples_as_fast_as_possible(tmp_path):
     e = s["combined"]["errors"]
     print(f"combined: position {e['geodetic_position_m']:.1f} m, azimuth {e['geodetic_azimuth0_arcsec']:.2f}\" "
           f"(astronomic {e['astronomic_azimuth0_arcsec']:.2f}\"); per fix {s['per_fix']['overall']['geodetic_position_m']}")
-    assert e["geodetic_position_m"] <= 40.0
-    # what no plan removes: the cluster's turn about Z_B from the calibration errors (dA) and the
-    # deflection data's eta error (eq. 12: -e_eta tan(phi)); the rest (encoder quantisation over 4
-    # positions ~0.15", drift, noise) stays under 0.5"
+    assert e["geodetic_position_m"] <= 40.0 and e["geodetic_azimuth0_arcsec"] <= 1.5  # the issue's limits
+    # what is left: the calibrated cluster's turn about Z_B (dA, the turntable zero's error) and
+    # the field site's deflection data eta error (eq. 12: -e_eta tan(phi)), which no plan
+    # removes; the rest (encoder quantisation over 4 positions ~0.15", drift, noise) under 0.5"
     twin = field_twin(1)
-    d_az = calibration_tilt_arcsec(twin.nominal, twin.true_device)[2]
+    d_az = calibration_tilt_arcsec(field_calibration.result.device, twin.true_device)[2]
     e_eta = twin.draws.deflection_error_arcsec[1]
     expected = d_az - e_eta * math.tan(math.radians(twin.world.site.lat_deg))
     assert e["geodetic_azimuth0_signed_arcsec"] == pytest.approx(expected, abs=0.5)
+    assert e["astronomic_azimuth0_arcsec"] <= 0.5
+    assert Session(out).device().name.endswith("(calibrated)")  # what it was solved with, recorded
 
 
 def test_recording_holds_frames_stars_residuals_and_device_log(tmp_path):

@@ -1,0 +1,125 @@
+"""The calibration night before a field session, on the twin: the field head calibrated from
+star fields on a surveyed pillar (calibration/), then the session solved with the result.
+
+Why it is needed. The twin's head is not the nominal one: every camera's mount and optics are
+off by the budget's calibration errors (paper section 2.1 items 7-8; budget ``device.*``).
+Their net effect on a solve is a small rotation of the three cameras together
+(:func:`field.runner.calibration_tilt_arcsec`). Its horizontal part acts as an inclinometer
+bias, which the four-position plan cancels. Its part about Z_B (-0.94" on seed 1) is a fixed
+azimuth error that no turntable plan can cancel, because it turns with the head. Star images
+cannot see it either: a turn of all the mounts about Z_B is a gauge freedom of the calibration
+(calibration.fit, step 6). Only a surveyed azimuth can fix it. So, as in practice, the head is
+calibrated against a reference before the field night, with the ``reference`` gauge.
+
+Where. :data:`CALIBRATION_NIGHT` is a surveyed pillar 3 km from the field site, two nights
+before the field session. It has its own true deflection, its own deflection-data error (a new
+draw of the budget's item A), and its own surveyed geodetic azimuth of X_B at turntable 0. The
+calibration converts that reference to astronomic with the pillar's deflection data (eq. 12:
+A = A_geo + eta tan(phi)). It also sees the stars in the astronomic frame the same data give,
+where any fixed direction's azimuth is A_geo + eta_data tan(phi) too. The two carry the same
+data error and it cancels, so the calibrated turn about Z_B does not depend on the pillar's
+deflection data (``tests/test_field_calibration.py`` moves eta by 3" and checks this). The field
+site's own data error, which no plan removes, stays in the field result, as it should.
+
+What is the same as the field world: the head (nominal device; true device with its
+calibration errors and the paper-sized inclinometer bias of :func:`field.runner.field_twin`)
+and the budget. What is not: the site, the time, and the night's draws (noise, refraction-model
+error, weather, platform drift, wander and vibration), none of them switched off. The head
+sits on the pillar's turntable (``seated``: Z_B along the table axis, the body frame
+calibration.fit defines), and the exposure is the calibration twin's 0.5 s (the paper's
+centroid noise, calibration.capture).
+
+On seeds 1-3 (8 positions x 10 frames, 80 samples, 20-25 s) the head's turn about Z_B goes
+from -0.94/-0.82/+0.15" (nominal) to -0.14/-0.09/+0.07" (calibrated; the turntable zero's
+1-sigma is 0.10"). The inclinometer bias comes out within 0.32" of the truth: the platform
+wanders during the capture.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from calibration.capture import CaptureReport, calibration_twin, capture_twin_calibration
+from calibration.fit import CalibrationResult, FitOptions, calibrate_session
+from calibration.plan import CalibrationPlan, make_plan
+from mocks.world import Site, WorldSettings
+
+#: The calibration pillar: a surveyed site 3 km south-east of the field site (true deflection
+#: xi 1.0", eta -2.0"), two nights before the field session, X_B at turntable 0 towards 12.3 deg.
+CALIBRATION_NIGHT = WorldSettings(site=Site(43.0 + 49.0 / 60.0, 125.0 + 26.0 / 60.0, 230.0, 1.0, -2.0),
+                                  start_utc="2014-10-08T13:00:00Z", azimuth0_deg=12.3)
+#: The pillar night's draws use seed + this offset, so they are independent of the field night's.
+NIGHT_SEED_OFFSET = 1000
+#: The default plan: 8 turntable positions (4 angles, each with its reversal) x 10 frames.
+DEFAULT_POSITIONS, DEFAULT_FRAMES = 8, 10
+SUMMARY_FILE = "calibration_night.json"
+DEVICE_FILE = "calibrated.toml"
+
+
+@dataclass
+class CalibrationNight:
+    """What :func:`calibrate_field_head` made. ``truth``: the calibrated device scored against
+    the twin's true head (arcsec; a real head has no such numbers)."""
+
+    folder: Path
+    device_file: Path
+    fit_file: Path
+    capture: CaptureReport
+    result: CalibrationResult
+    truth: dict
+
+    def summary(self) -> dict:
+        return json.loads((self.folder / SUMMARY_FILE).read_text(encoding="utf-8"))
+
+
+def pillar_twin(seed: int = 1, *, device=None, budget=None, bias="paper", clock: str = "fast", **twin_options):
+    """The twin of the calibration night (module docstring) for the head of
+    ``field_twin(seed, device=device, budget=budget, bias=bias)``."""
+    from field.runner import field_twin
+
+    head = field_twin(seed, device=device, budget=budget, bias=bias)
+    return calibration_twin(head.nominal, head.true_device, seed=seed + NIGHT_SEED_OFFSET,
+                            world=replace(CALIBRATION_NIGHT, clock=clock), still=False, seated=True,
+                            refraction_error=True, budget=head.budget, **twin_options)
+
+
+def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="paper",
+                         plan: CalibrationPlan | None = None, crossval: bool = True, overwrite: bool = False,
+                         capture_progress=None, fit_progress=None) -> CalibrationNight:
+    """Capture the calibration night of the field head (``seed``) into ``OUT/session``, solve it
+    with the ``reference`` gauge (calibration.fit) and write ``OUT/calibrated.toml`` with its
+    fit archive and ``OUT/calibration_night.json`` (what was done, and the result against the
+    twin's truth). The calibrated device file is what ``hil field run --calibration`` takes.
+
+    capture_progress(done, total, line, stars) and fit_progress(stage, done, total) are the
+    callbacks of calibration.capture and calibration.fit."""
+    from field.runner import calibration_tilt_arcsec
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    plan = plan or make_plan(DEFAULT_POSITIONS, DEFAULT_FRAMES)
+    twin = pillar_twin(seed, device=device, budget=budget, bias=bias)
+    rep = capture_twin_calibration(out / "session", plan, twin=twin, progress=capture_progress, overwrite=overwrite)
+    res = calibrate_session(out / "session", twin.nominal, FitOptions(gauge="reference", crossval=crossval),
+                            progress=fit_progress)
+    dev_path, fit_path = res.save(out / DEVICE_FILE)
+    true = twin.true_device
+    before = calibration_tilt_arcsec(twin.nominal, true)
+    after = calibration_tilt_arcsec(res.device, true)
+    truth = {
+        "nominal_vs_true_arcsec": dict(zip(("b_rho", "b_tau", "azimuth"), before)),
+        "calibrated_vs_true_arcsec": dict(zip(("b_rho", "b_tau", "azimuth"), after)),
+        "bias_error_arcsec": [(c - t) * 3600.0 for c, t in zip(res.device.inclinometer_bias_deg,
+                                                              true.inclinometer_bias_deg)],
+    }
+    zero = res.shared.get("turntable_zero_deg")  # (deg, 1-sigma deg): the turn about Z_B's uncertainty
+    record = {"seed": seed, "pillar": twin.site_info(), "reference": twin.reference_info(),
+              "start_utc": CALIBRATION_NIGHT.start_utc, "plan": plan.name, "samples": rep.samples,
+              "capture": rep.summary(), "gauge": res.gauge, "device_file": dev_path.name,
+              "fit_file": fit_path.name, "warnings": list(res.warnings),
+              "turntable_zero_sigma_arcsec": None if zero is None else zero[1] * 3600.0,
+              "truth": truth}
+    (out / SUMMARY_FILE).write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
+    return CalibrationNight(out, dev_path, fit_path, rep, res, truth)

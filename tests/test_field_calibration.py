@@ -1,0 +1,90 @@
+"""The calibration night of the field twin's head (field.calibration_night): what it finds, what
+it does not absorb, and the command line. The 1000-sample session solved with it is in
+test_field_recording.py."""
+
+import json
+import math
+import os
+from pathlib import Path
+
+import pytest
+
+from calibration.fit import FitOptions, calibrate_session
+from field.calibration_night import CALIBRATION_NIGHT, SUMMARY_FILE
+from field.runner import calibration_tilt_arcsec, field_twin
+from hil.device import load_device, nominal_device, save_device
+
+
+def test_the_night_finds_the_turn_about_z_that_no_plan_cancels(field_calibration):
+    night = field_calibration
+    t = night.truth
+    zero_sigma = night.summary()["turntable_zero_sigma_arcsec"]
+    before, after = t["nominal_vs_true_arcsec"]["azimuth"], t["calibrated_vs_true_arcsec"]["azimuth"]
+    # seed 1's head: the nominal device leaves -0.94" about Z_B (the four-position session's
+    # azimuth error before calibration); the calibrated one only the turntable zero's error
+    assert before == pytest.approx(calibration_tilt_arcsec(field_twin(1).nominal, field_twin(1).true_device)[2])
+    assert abs(before) > 0.5
+    assert 0.0 < zero_sigma < 0.3
+    assert abs(after) <= 3.0 * zero_sigma
+    # the horizontal part (what acts as an inclinometer bias) goes too
+    assert math.hypot(t["calibrated_vs_true_arcsec"]["b_rho"], t["calibrated_vs_true_arcsec"]["b_tau"]) < 0.3
+    # the inclinometer bias: the fit's 1-sigma, tripled, plus the platform's wander during the
+    # capture (0.3" amplitude, PlatformModel), which the fit sees as a bias
+    b = night.result.shared["bias_arcsec"]
+    for err, (_, sigma) in zip(t["bias_error_arcsec"], b):
+        assert abs(err) <= 3.0 * sigma + 0.3
+
+
+def test_the_night_is_on_another_site_with_its_own_draws(field_calibration):
+    session = json.loads((field_calibration.folder / "session" / "session.json").read_text())
+    field = field_twin(1)
+    assert session["site"]["lat_deg"] == pytest.approx(CALIBRATION_NIGHT.site.lat_deg)
+    assert session["site"]["lat_deg"] != pytest.approx(field.world.site.lat_deg, abs=1e-3)
+    assert session["reference"]["kind"] == "geodetic"
+    night_draws = session["truth"]["session_draws"]
+    assert night_draws["deflection_error_arcsec"] != list(field.draws.deflection_error_arcsec)
+    assert night_draws["refraction_error_arcsec"] != 0.0  # not switched off
+    # the same head: the true device of the field twin
+    assert session["truth"]["device"] == json.loads(json.dumps(field.true_device.to_dict()))
+
+
+def test_the_calibrated_turn_does_not_depend_on_the_pillars_deflection_data(field_calibration, tmp_path):
+    # module docstring: the geodetic reference and the stars' frame carry the same data error
+    # (eq. 12), so moving the pillar's eta by 3" (2.9" in azimuth at 43.8 deg) leaves the turn
+    # about Z_B where it was (second order: (3")^2 ~ 2e-10 rad); the plumb offset takes the 3"
+    src = field_calibration.folder / "session"
+    for p in src.iterdir():
+        if p.name != "session.json":
+            os.symlink(p, tmp_path / p.name)
+    s = json.loads((src / "session.json").read_text())
+    s["site"]["dov_arcsec"][1] += 3.0
+    (tmp_path / "session.json").write_text(json.dumps(s))
+    moved = calibrate_session(tmp_path, None, FitOptions(gauge="reference", crossval=False))
+    d_rho, d_tau, d_az = calibration_tilt_arcsec(moved.device, field_calibration.result.device)
+    assert abs(d_az) < 0.01 and abs(d_rho) < 0.01 and abs(d_tau) < 0.01
+    old = [v for v, _ in field_calibration.result.shared["plumb_offset_arcsec"]]
+    new = [v for v, _ in moved.shared["plumb_offset_arcsec"]]
+    assert sorted(abs(n - o) for n, o in zip(new, old)) == pytest.approx([0.0, 3.0], abs=0.01)
+
+
+def test_command_line_calibrates_and_a_wrong_calibration_is_refused(tmp_path):
+    from typer.testing import CliRunner
+
+    from hil.cli_field import field_app
+
+    runner = CliRunner()
+    r = runner.invoke(field_app, ["calibrate", "--out", str(tmp_path / "cal"), "--positions", "4", "--frames", "3",
+                                  "--no-crossval"])
+    assert r.exit_code == 0, r.output
+    assert "turn about Z_B" in r.output and "hil field run --mock --seed 1 --calibration" in r.output
+    record = json.loads((tmp_path / "cal" / SUMMARY_FILE).read_text())
+    assert record["samples"] == 12 and record["gauge"] == "reference"
+    assert load_device(tmp_path / "cal" / "calibrated.toml").cameras[0].name == "cam0"
+
+    nominal = nominal_device()
+    other = nominal.with_cameras([c.with_(name=f"x{i}") for i, c in enumerate(nominal.cameras)])
+    save_device(other, tmp_path / "other.toml")
+    r = runner.invoke(field_app, ["run", "--out", str(tmp_path / "x"), "--no-live", "--samples", "4",
+                                  "--calibration", str(tmp_path / "other.toml")])
+    assert r.exit_code == 2 and "other.toml" in r.output and "x0" in r.output and "Traceback" not in r.output
+    assert not Path(tmp_path / "x" / "samples.jsonl").exists()
