@@ -12,8 +12,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e ".[test]"
 	@touch $(STAMP)
 
+# The suite's plan on the paper's field twin: the head calibrated on a surveyed pillar, then the
+# 1000-sample four-position session solved with that calibration (docs/field.md).
 demo: $(STAMP)
-	$(VENV)/bin/hil field run --mock --out out/demo --overwrite
+	$(VENV)/bin/hil field calibrate --out out/demo-calibration --overwrite
+	$(VENV)/bin/hil field run --mock --calibration out/demo-calibration/calibrated.toml --out out/demo --overwrite
 
 test: $(STAMP)
 	$(VENV)/bin/pytest -q -p no:cacheprovider
