@@ -133,6 +133,9 @@ def run(
             solve_with, solve_file = solving_device(twin.nominal, calibration)
             console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias}); "
                           f"solving with {solve_file or 'the nominal device'}", highlight=False)
+            if solve_file is None:
+                console.print("[yellow]note:[/] the head's calibration errors stay in the result; "
+                              "'hil field calibrate' first, then --calibration, removes them", highlight=False)
             result = run_session(twin.devices(), out_dir, device=solve_with, device_file=solve_file, config=config,
                                  site=twin.site_info(), reference=twin.reference_info(), truth_source=twin, view=view)
         else:
