@@ -104,7 +104,7 @@ from hil.errors import InputError
 from hil.identify import identify_lost_in_space, load_index
 from hil.iers import EarthOrientation
 from hil.refraction import Met, MetError, apply_refraction, remove_refraction
-from hil.session import Session
+from hil.session import Session, json_default
 from hil.solve import blended_stars
 from hil.timescale import as_utc_jd
 from hil.wahba import solve_svd
@@ -1174,7 +1174,7 @@ class CalibrationResult:
         device_path = Path(device_path)
         fit_path = Path(fit_path) if fit_path is not None else fit_archive_path(device_path)
         save_device(self.device, device_path)
-        fit_path.write_text(json.dumps(self.to_json(), default=_json_default) + "\n", encoding="utf-8")
+        fit_path.write_text(json.dumps(self.to_json(), default=json_default) + "\n", encoding="utf-8")
         return device_path, fit_path
 
 
@@ -1182,14 +1182,6 @@ def fit_archive_path(device_path) -> Path:
     """Where the fit archive of a calibrated device file goes: ``NAME.fit.json`` beside it."""
     p = Path(device_path)
     return p.with_name(p.stem + ".fit.json")
-
-
-def _json_default(x):
-    if isinstance(x, np.generic):
-        return x.item()
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
 
 
 # =========================================================================== main entry point

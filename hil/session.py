@@ -51,14 +51,15 @@ def write_json_atomic(path: Path, obj) -> None:
     """Write JSON to ``path`` through a temporary file and a rename (never half-written)."""
     tmp = path.with_name(path.name + ".tmp")
     with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(obj, f, indent=2, default=_json_default)
+        json.dump(obj, f, indent=2, default=json_default)
         f.write("\n")
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, path)
 
 
-def _json_default(x):
+def json_default(x):
+    """``json.dumps(default=...)`` for numpy scalars and arrays."""
     if isinstance(x, np.generic):
         return x.item()
     if isinstance(x, np.ndarray):
@@ -68,7 +69,7 @@ def _json_default(x):
 
 def dumps_line(obj) -> str:
     """One compact JSON line (NaN written as null)."""
-    return json.dumps(_nan_to_none(obj), separators=(",", ":"), default=_json_default)
+    return json.dumps(_nan_to_none(obj), separators=(",", ":"), default=json_default)
 
 
 def _nan_to_none(obj):

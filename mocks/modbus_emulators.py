@@ -27,6 +27,7 @@ from pymodbus.server import ModbusTcpServer
 from pymodbus.simulator import DataType, SimData, SimDevice
 
 from drivers.met_modbus import RegisterMap, encode_field
+from mocks.faults import FaultBook
 
 __all__ = ["MetModbusEmulator", "MODBUS_FAULTS", "free_port"]
 
@@ -49,8 +50,8 @@ class MetModbusEmulator:
         self.regmap = regmap
         self.met_source = met_source
         self.unit = regmap.default_unit if unit is None else unit
-        self.faults: dict[str, dict] = {}
         self.lock = threading.Lock()
+        self.faults = FaultBook(MODBUS_FAULTS, self.lock)
         self.down_until = 0.0
         self.requests: list[bytes] = []
         self._conns: list[socket.socket] = []
@@ -65,14 +66,11 @@ class MetModbusEmulator:
     # --------------------------------------------------------------------- faults
     def inject(self, fault: str, count: int | None = None, **params) -> None:
         """Turn ``fault`` on for the next ``count`` answers (None: until :meth:`clear`)."""
-        if fault not in MODBUS_FAULTS:
-            raise ValueError(f"unknown fault {fault!r} (known: {', '.join(MODBUS_FAULTS)})")
-        with self.lock:
-            self.faults[fault] = {"count": count, **params}
+        self.faults.inject(fault, count, **params)
 
     def clear(self, fault: str | None = None) -> None:
-        with self.lock:
-            self.faults.clear() if fault is None else self.faults.pop(fault, None)
+        """Turn one fault (or all) off."""
+        self.faults.clear(fault)
 
     def disconnect(self, for_s: float) -> None:
         """Close every open connection now and refuse connections for ``for_s`` seconds."""
@@ -81,17 +79,6 @@ class MetModbusEmulator:
             conns, self._conns = self._conns, []
         for c in conns:
             _close(c)
-
-    def _take(self, fault: str) -> dict | None:
-        with self.lock:
-            f = self.faults.get(fault)
-            if f is None:
-                return None
-            if f["count"] is not None:
-                f["count"] -= 1
-                if f["count"] <= 0:
-                    del self.faults[fault]
-            return f
 
     # -------------------------------------------------------------------- server
     async def _action(self, function_code, start_address, address, count, registers, set_values):
@@ -225,14 +212,14 @@ class MetModbusEmulator:
             _close(upstream)
 
     def _answer(self, client: socket.socket, ans: bytes) -> None:
-        if self._take("silence") is not None:
+        if self.faults.take("silence") is not None:
             return
-        slow = self._take("slow")
+        slow = self.faults.take("slow")
         if slow is not None:
             time.sleep(float(slow.get("delay_s", 0.5)))
-        if self._take("bad_checksum") is not None:
+        if self.faults.take("bad_checksum") is not None:
             ans = ans[:-1] + bytes([ans[-1] ^ 0xFF])
-        if self._take("truncate") is not None:
+        if self.faults.take("truncate") is not None:
             ans = ans[: len(ans) // 2]
         client.sendall(ans)
 

@@ -31,6 +31,7 @@ import serial
 from drivers.inclinometer_ascii import format_ags_reply
 from drivers.inclinometer_rion import (CMD_READ_ANGLES, CMD_SET_ZERO, HEADER, REPLY_BIT, encode_bcd_angle,
                                        rion_checksum, rion_frame)
+from mocks.faults import FaultBook
 
 __all__ = ["SerialEmulator", "AgsEmulator", "RionEmulator", "SimSerial", "register", "unregister",
            "get_emulator", "FAULTS"]
@@ -55,7 +56,7 @@ class SerialEmulator(abc.ABC):
         self.parity = parity
         self.latency_s = float(latency_s)
         self.lock = threading.RLock()
-        self.faults: dict[str, dict] = {}
+        self.faults = FaultBook(FAULTS, self.lock)
         self.epoch = 0
         self.down_until = 0.0
         self.requests: list[bytes] = []
@@ -65,20 +66,14 @@ class SerialEmulator(abc.ABC):
     # ----------------------------------------------------------------- fault control
     def inject(self, fault: str, count: int | None = None, **params) -> None:
         """Turn ``fault`` on for the next ``count`` answers (None: until :meth:`clear`)."""
-        if fault not in FAULTS:
-            raise ValueError(f"unknown fault {fault!r} (known: {', '.join(FAULTS)})")
         with self.lock:
-            self.faults[fault] = {"count": count, **params}
+            self.faults.inject(fault, count, **params)
             if fault == "stuck":
                 self._stuck_value = None
 
     def clear(self, fault: str | None = None) -> None:
         """Turn one fault (or all) off."""
-        with self.lock:
-            if fault is None:
-                self.faults.clear()
-            else:
-                self.faults.pop(fault, None)
+        self.faults.clear(fault)
 
     def disconnect(self, for_s: float) -> None:
         """Drop off the line now; open ports fail from now on, reopening works after ``for_s`` s."""
@@ -88,17 +83,6 @@ class SerialEmulator(abc.ABC):
 
     def is_down(self, now: float) -> bool:
         return now < self.down_until
-
-    def _take(self, fault: str) -> dict | None:
-        """The parameters of ``fault`` if it applies to this answer (consuming one count)."""
-        f = self.faults.get(fault)
-        if f is None:
-            return None
-        if f["count"] is not None:
-            f["count"] -= 1
-            if f["count"] <= 0:
-                del self.faults[fault]
-        return f
 
     # ------------------------------------------------------------------------ values
     def reading(self) -> tuple[float, float]:
@@ -118,19 +102,19 @@ class SerialEmulator(abc.ABC):
         """Queue ``reply`` on ``out`` as (due_time, bytes), with the faults applied."""
         if not reply:
             return
-        if self._take("silence") is not None:
+        if self.faults.take("silence") is not None:
             return
         delay = self.latency_s
-        slow = self._take("slow")
+        slow = self.faults.take("slow")
         if slow is not None:
             delay += float(slow.get("delay_s", 0.5))
-        if self._take("garble") is not None:
+        if self.faults.take("garble") is not None:
             reply = self.garble(reply)
-        if self._take("bad_checksum") is not None:
+        if self.faults.take("bad_checksum") is not None:
             reply = reply[:-1] + bytes([(reply[-1] + 1) & 0xFF])
-        if self._take("truncate") is not None:
+        if self.faults.take("truncate") is not None:
             reply = reply[: len(reply) // 2]
-        if self._take("noise") is not None:
+        if self.faults.take("noise") is not None:
             reply = b"\x00\xff\x13" + reply
         out.append((now + delay + len(reply) * _BYTE_TIME_S, reply))
 

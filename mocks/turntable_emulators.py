@@ -33,6 +33,7 @@ from pymodbus.constants import ExcCodes
 from drivers.met_modbus import RegisterMap, encode_field, modbus_crc
 from drivers.turntable_encoder import DIRECTIONS, EncoderMap, load_encoder_map
 from drivers.turntable_newport import AXIS_ERRORS, error_message
+from mocks.faults import FaultBook
 from mocks.modbus_emulators import MODBUS_FAULTS, MetModbusEmulator
 from mocks.serial_emulators import SerialEmulator
 from mocks.world import TurntableModel, TurntableMotion
@@ -224,6 +225,7 @@ class BriterEncoderEmulator(MetModbusEmulator):
         shim = RegisterMap(encmap.model, encmap.default_unit, {"position": encmap.position})
         # the met scaffolding (server + fault proxy) with this map; _action below replaces its refill
         super().__init__(shim, dict, unit=encmap.default_unit if unit is None else unit)
+        self.faults = FaultBook(ENCODER_FAULTS, self.lock)  # the faults of :data:`ENCODER_FAULTS`
         self.encmap = encmap
         self.table = table
         self.direction = direction
@@ -231,13 +233,6 @@ class BriterEncoderEmulator(MetModbusEmulator):
         self.writes: list[tuple[int, int]] = []
         pos = encmap.position
         self._size = max(pos.address + pos.count, encmap.zero_address + 1, encmap.direction_address + 1, 16)
-
-    def inject(self, fault: str, count: int | None = None, **params) -> None:
-        """Turn ``fault`` (one of :data:`ENCODER_FAULTS`) on for the next ``count`` answers."""
-        if fault not in ENCODER_FAULTS:
-            raise ValueError(f"unknown fault {fault!r} (known: {', '.join(ENCODER_FAULTS)})")
-        with self.lock:
-            self.faults[fault] = {"count": count, **params}
 
     # ------------------------------------------------------------------ counts
     def raw_count(self) -> int:
@@ -285,7 +280,7 @@ class BriterEncoderEmulator(MetModbusEmulator):
         return None
 
     def _answer(self, client, ans: bytes) -> None:
-        if len(ans) >= 4 and self._take("garble") is not None:
+        if len(ans) >= 4 and self.faults.take("garble") is not None:
             ans = self._garble(ans)
         super()._answer(client, ans)
 
