@@ -21,6 +21,12 @@ data error and it cancels, so the calibrated turn about Z_B does not depend on t
 deflection data (``tests/test_field_calibration.py`` moves eta by 3" and checks this). The field
 site's own data error, which no plan removes, stays in the field result, as it should.
 
+The pillar's reference is a survey, not the truth: its azimuth is off by a draw of
+N(0, :data:`REFERENCE_SIGMA_ARCSEC`), a first-order astro-geodetic azimuth (the paper quotes its
+own reference to 0.0001 deg, 0.36"). The calibration cannot tell this error from a turn of the
+mounts, so it goes one for one into the calibrated turn about Z_B, and from there into every
+field azimuth.
+
 What is the same as the field world: the head (nominal device; true device with its
 calibration errors and the paper-sized inclinometer bias of :func:`field.runner.field_twin`)
 and the budget. What is not: the site, the time, and the night's draws (noise, refraction-model
@@ -29,10 +35,11 @@ sits on the pillar's turntable (``seated``: Z_B along the table axis, the body f
 calibration.fit defines), and the exposure is the calibration twin's 0.5 s (the paper's
 centroid noise, calibration.capture).
 
-On seeds 1-3 (8 positions x 10 frames, 80 samples, 20-25 s) the head's turn about Z_B goes
-from -0.94/-0.82/+0.15" (nominal) to -0.14/-0.09/+0.07" (calibrated; the turntable zero's
-1-sigma is 0.10"). The inclinometer bias comes out within 0.32" of the truth: the platform
-wanders during the capture.
+On seeds 1-3 (8 positions x 10 frames, 80 samples, 20-25 s) with an exact reference, the
+head's turn about Z_B goes from -0.94/-0.82/+0.15" (nominal) to -0.14/-0.09/+0.07" (calibrated;
+the turntable zero's 1-sigma is 0.10"); the reference's survey error adds to that. The
+inclinometer bias comes out within 0.32" of the truth: the platform wanders during the
+capture.
 """
 
 from __future__ import annotations
@@ -41,7 +48,9 @@ import json
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from calibration.capture import CaptureReport, calibration_twin, capture_twin_calibration
+import numpy as np
+
+from calibration.capture import CaptureReport, calibration_twin, capture_calibration
 from calibration.fit import CalibrationResult, FitOptions, calibrate_session
 from calibration.plan import CalibrationPlan, make_plan
 from mocks.world import Site, WorldSettings
@@ -52,6 +61,8 @@ CALIBRATION_NIGHT = WorldSettings(site=Site(43.0 + 49.0 / 60.0, 125.0 + 26.0 / 6
                                   start_utc="2014-10-08T13:00:00Z", azimuth0_deg=12.3)
 #: The pillar night's draws use seed + this offset, so they are independent of the field night's.
 NIGHT_SEED_OFFSET = 1000
+#: 1-sigma (arcsec) of the pillar's surveyed azimuth of X_B at turntable 0.
+REFERENCE_SIGMA_ARCSEC = 0.3
 #: The default plan: 8 turntable positions (4 angles, each with its reversal) x 10 frames.
 DEFAULT_POSITIONS, DEFAULT_FRAMES = 8, 10
 SUMMARY_FILE = "calibration_night.json"
@@ -85,13 +96,25 @@ def pillar_twin(seed: int = 1, *, device=None, budget=None, bias="paper", clock:
                             refraction_error=True, budget=head.budget, **twin_options)
 
 
+def surveyed_reference(twin, seed: int, sigma_arcsec: float = REFERENCE_SIGMA_ARCSEC) -> tuple[dict, float]:
+    """The pillar's reference as surveyed: formats.md ``reference`` (geodetic azimuth of X_B at
+    turntable 0) off the twin's truth by a N(0, sigma_arcsec) draw of its own stream. Returns
+    (reference, the survey error in arcsec)."""
+    error = float(np.random.default_rng([seed, NIGHT_SEED_OFFSET, 1]).normal(0.0, sigma_arcsec)) if sigma_arcsec else 0.0
+    ref = dict(twin.reference_info())
+    ref["azimuth_deg"] = (ref["azimuth_deg"] + error / 3600.0) % 360.0
+    return ref, error
+
+
 def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="paper",
-                         plan: CalibrationPlan | None = None, crossval: bool = True, overwrite: bool = False,
-                         capture_progress=None, fit_progress=None) -> CalibrationNight:
+                         plan: CalibrationPlan | None = None, reference_sigma_arcsec: float = REFERENCE_SIGMA_ARCSEC,
+                         crossval: bool = True, overwrite: bool = False, capture_progress=None,
+                         fit_progress=None) -> CalibrationNight:
     """Capture the calibration night of the field head (``seed``) into ``OUT/session``, solve it
     with the ``reference`` gauge (calibration.fit) and write ``OUT/calibrated.toml`` with its
     fit archive and ``OUT/calibration_night.json`` (what was done, and the result against the
     twin's truth). The calibrated device file is what ``hil field run --calibration`` takes.
+    reference_sigma_arcsec: the survey error of the pillar's reference (0: exact).
 
     capture_progress(done, total, line, stars) and fit_progress(stage, done, total) are the
     callbacks of calibration.capture and calibration.fit."""
@@ -101,7 +124,9 @@ def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="
     out.mkdir(parents=True, exist_ok=True)
     plan = plan or make_plan(DEFAULT_POSITIONS, DEFAULT_FRAMES)
     twin = pillar_twin(seed, device=device, budget=budget, bias=bias)
-    rep = capture_twin_calibration(out / "session", plan, twin=twin, progress=capture_progress, overwrite=overwrite)
+    reference, survey_error = surveyed_reference(twin, seed, reference_sigma_arcsec)
+    rep = capture_calibration(twin.devices(), plan, out / "session", device=twin.nominal, site=twin.site_info(),
+                              reference=reference, truth_source=twin, progress=capture_progress, overwrite=overwrite)
     res = calibrate_session(out / "session", twin.nominal, FitOptions(gauge="reference", crossval=crossval),
                             progress=fit_progress)
     dev_path, fit_path = res.save(out / DEVICE_FILE)
@@ -113,9 +138,11 @@ def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="
         "calibrated_vs_true_arcsec": dict(zip(("b_rho", "b_tau", "azimuth"), after)),
         "bias_error_arcsec": [(c - t) * 3600.0 for c, t in zip(res.device.inclinometer_bias_deg,
                                                               true.inclinometer_bias_deg)],
+        "reference_survey_error_arcsec": survey_error,
     }
     zero = res.shared.get("turntable_zero_deg")  # (deg, 1-sigma deg): the turn about Z_B's uncertainty
-    record = {"seed": seed, "pillar": twin.site_info(), "reference": twin.reference_info(),
+    record = {"seed": seed, "pillar": twin.site_info(), "reference": reference,
+              "reference_sigma_arcsec": reference_sigma_arcsec,
               "start_utc": CALIBRATION_NIGHT.start_utc, "plan": plan.name, "samples": rep.samples,
               "capture": rep.summary(), "gauge": res.gauge, "device_file": dev_path.name,
               "fit_file": fit_path.name, "warnings": list(res.warnings),

@@ -177,6 +177,8 @@ def calibrate(
     bias: str = typer.Option("paper", "--bias", help="The head's inclinometer bias: paper, drawn or RHO,TAU arcsec."),
     positions: int = typer.Option(8, "--positions", min=2, help="Turntable positions (each angle with its reversal)."),
     frames: int = typer.Option(10, "--frames", min=1, help="Frames per position."),
+    reference_sigma: float = typer.Option(0.3, "--reference-sigma", min=0.0,
+                                          help="1-sigma of the pillar's surveyed reference azimuth (arcsec; 0: exact)."),
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a calibration session already in --out."),
     json_out: bool = typer.Option(False, "--json", help="Print the calibration night's record as JSON."),
@@ -204,7 +206,8 @@ def calibrate(
                 bar.update(task, description=stage)
 
             night = calibrate_field_head(out_dir, seed=seed, device=load_or_none(device), budget=budget,
-                                         bias=parse_bias(bias), plan=plan, crossval=crossval, overwrite=overwrite,
+                                         bias=parse_bias(bias), plan=plan, reference_sigma_arcsec=reference_sigma,
+                                         crossval=crossval, overwrite=overwrite,
                                          capture_progress=captured, fit_progress=fitting)
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
@@ -217,7 +220,8 @@ def calibrate(
     out.print(f"gauge {record['gauge']}; turntable zero +- {record['turntable_zero_sigma_arcsec']:.2f}\"", highlight=False)
     out.print(f"against the twin's true head: turn about Z_B {t['nominal_vs_true_arcsec']['azimuth']:+.2f}\" nominal, "
               f"{t['calibrated_vs_true_arcsec']['azimuth']:+.2f}\" calibrated; inclinometer bias error "
-              f"({t['bias_error_arcsec'][0]:+.2f}\", {t['bias_error_arcsec'][1]:+.2f}\")", highlight=False)
+              f"({t['bias_error_arcsec'][0]:+.2f}\", {t['bias_error_arcsec'][1]:+.2f}\"); the reference's survey error "
+              f"{t['reference_survey_error_arcsec']:+.2f}\"", highlight=False)
     for w in record["warnings"]:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
     out.print(f"wrote {night.device_file}; next: hil field run --mock --seed {seed} --calibration {night.device_file} "

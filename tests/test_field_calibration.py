@@ -21,11 +21,14 @@ def test_the_night_finds_the_turn_about_z_that_no_plan_cancels(field_calibration
     zero_sigma = night.summary()["turntable_zero_sigma_arcsec"]
     before, after = t["nominal_vs_true_arcsec"]["azimuth"], t["calibrated_vs_true_arcsec"]["azimuth"]
     # seed 1's head: the nominal device leaves -0.94" about Z_B (the four-position session's
-    # azimuth error before calibration); the calibrated one only the turntable zero's error
+    # azimuth error before calibration); the calibrated one only the reference's survey error
+    # (one for one: the solved azimuths turn with the reference) and the turntable zero's error
     assert before == pytest.approx(calibration_tilt_arcsec(field_twin(1).nominal, field_twin(1).true_device)[2])
     assert abs(before) > 0.5
     assert 0.0 < zero_sigma < 0.3
-    assert abs(after) <= 3.0 * zero_sigma
+    survey = t["reference_survey_error_arcsec"]
+    assert survey != 0.0 and abs(survey) < 4.0 * night.summary()["reference_sigma_arcsec"]
+    assert after == pytest.approx(survey, abs=3.0 * zero_sigma)
     # the horizontal part (what acts as an inclinometer bias) goes too
     assert math.hypot(t["calibrated_vs_true_arcsec"]["b_rho"], t["calibrated_vs_true_arcsec"]["b_tau"]) < 0.3
     # the inclinometer bias: the fit's 1-sigma, tripled, plus the platform's wander during the

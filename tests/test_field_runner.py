@@ -301,9 +301,9 @@ class ScheduledAgs:
 
             def receive(self, data, now, out):
                 if 5 <= self.sample() <= 7:
-                    self.faults["garble"] = {"count": None}
+                    self.inject("garble")
                 else:
-                    self.faults.pop("garble", None)
+                    self.clear("garble")
                 if self.sample() == 11 and not getattr(self, "dropped", False):
                     self.dropped = True
                     self.epoch += 1  # the line drops: open ports fail
