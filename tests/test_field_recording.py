@@ -79,7 +79,8 @@ def test_thousand_samples_as_fast_as_possible(tmp_path, field_calibration):
     print(f"combined: position {e['geodetic_position_m']:.1f} m, azimuth {e['geodetic_azimuth0_arcsec']:.2f}\" "
           f"(astronomic {e['astronomic_azimuth0_arcsec']:.2f}\"); per fix {s['per_fix']['overall']['geodetic_position_m']}")
     assert e["geodetic_position_m"] <= 40.0 and e["geodetic_azimuth0_arcsec"] <= 1.5  # the issue's limits
-    # what is left: the calibrated cluster's turn about Z_B (dA, the turntable zero's error) and
+    # what is left: the calibrated cluster's turn about Z_B (dA: the pillar reference's survey
+    # error and the turntable zero's error) and
     # the field site's deflection data eta error (eq. 12: -e_eta tan(phi)), which no plan
     # removes; the rest (encoder quantisation over 4 positions ~0.15", drift, noise) under 0.5"
     twin = field_twin(1)
@@ -87,7 +88,7 @@ def test_thousand_samples_as_fast_as_possible(tmp_path, field_calibration):
     e_eta = twin.draws.deflection_error_arcsec[1]
     expected = d_az - e_eta * math.tan(math.radians(twin.world.site.lat_deg))
     assert e["geodetic_azimuth0_signed_arcsec"] == pytest.approx(expected, abs=0.5)
-    assert e["astronomic_azimuth0_arcsec"] <= 0.5
+    assert e["astronomic_azimuth0_arcsec"] <= abs(d_az) + 0.5
     assert Session(out).device().name.endswith("(calibrated)")  # what it was solved with, recorded
 
 
