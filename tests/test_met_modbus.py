@@ -43,7 +43,7 @@ def test_register_encoding_table(field, value, regs):
 
 @pytest.mark.parametrize("field,regs", [(VAISALA.fields["humidity_pct"], [0x0000, 0x7FC0]),  # quiet NaN 0x7FC00000
                                         (WXT.fields["temperature_c"], [32767]),
-                                        (WXT.fields["humidity_pct"], [65535])])
+                                        (WXT.fields["humidity_pct"], [32767])])
 def test_unavailable_sentinels(field, regs):
     assert decode_field(field, regs) is None
     assert encode_field(field, None) == regs
@@ -119,7 +119,7 @@ def test_values_and_request_bytes(met):
     if regmap.model.startswith("Vaisala PTU"):
         pdu = bytes([240, 3, 0, 0, 0, 34])  # one span: holding registers 0..33 of unit 240
     else:
-        pdu = bytes([1, 4, 0, 10, 0, 3])  # input registers 10..12 of unit 1
+        pdu = bytes([1, 4, 0, 10, 0, 22])  # one span: input registers 10..31 of unit 1 (RH 10, p 14, T 31)
     assert emu.requests == [pdu + modbus_crc(pdu)]
     state["temperature_c"] = 12.5
     assert drv.read(0.3).temperature_c == pytest.approx(12.5, abs=tol)
