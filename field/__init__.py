@@ -6,8 +6,10 @@
   which the inclinometer bias cancels;
 * :mod:`field.recording`: the Rerun recording (``session.rrd``);
 * :mod:`field.summary`: eqs. 13-15 per position and overall, Figs. 9-10, JSON and a table;
-* :mod:`field.console`: the operator's live view.
+* :mod:`field.console`: the operator's live view;
+* :mod:`field.calibration_night`: the twin's head calibrated on a surveyed pillar before the
+  field night, so that the session is solved with the head as it is.
 
-The command line is ``hil field run | replay | report`` (:mod:`hil.cli_field`); the operator's
+The command line is ``hil field run | calibrate | replay | report`` (:mod:`hil.cli_field`); the operator's
 guide is docs/field.md.
 """
