@@ -91,3 +91,25 @@ def test_command_line_calibrates_and_a_wrong_calibration_is_refused(tmp_path):
                                   "--calibration", str(tmp_path / "other.toml")])
     assert r.exit_code == 2 and "other.toml" in r.output and "x0" in r.output and "Traceback" not in r.output
     assert not Path(tmp_path / "x" / "samples.jsonl").exists()
+
+
+def test_a_nominal_night_replayed_with_the_calibration_is_the_calibrated_night(field_calibration, tmp_path):
+    # the twin's frames and readings do not depend on the device the session is solved with, so
+    # a session solved live with the nominal device and re-solved with the calibration
+    # (hil field replay --device) gives the fixes of the same night solved live with it
+    from field.runner import RunConfig, replay_session, run_twin_session
+    from field.summary import read_fixes
+
+    config = RunConfig(samples=40, frame_every=0, recording=False)
+    run_twin_session(tmp_path / "nominal", seed=1, config=config)
+    run_twin_session(tmp_path / "calibrated", seed=1, config=config, calibration=field_calibration.device_file)
+    replay_session(tmp_path / "nominal", field_calibration.device_file, out=tmp_path / "replayed")
+    live = read_fixes(tmp_path / "calibrated" / "fixes.jsonl")
+    again = read_fixes(tmp_path / "replayed" / "fixes.jsonl")
+    nominal = read_fixes(tmp_path / "nominal" / "fixes.jsonl")
+    assert len(live) == len(again) == 40 and all(f["ok"] for f in live + again)
+    for a, b, n in zip(live, again, nominal):
+        # the same stars and the same least squares: equal to the solver's convergence (1e-6")
+        for key in ("lat_deg", "lon_deg", "azimuth_deg"):
+            assert b["astronomic"][key] == pytest.approx(a["astronomic"][key], abs=1e-6 / 3600.0)
+        assert b["astronomic"]["azimuth_deg"] != pytest.approx(n["astronomic"]["azimuth_deg"], abs=0.05 / 3600.0)
