@@ -1,8 +1,9 @@
 """Capture plans for a star-field calibration: turntable positions, frames, dwell, weather limits.
 
-A plan is a TOML file that :mod:`calibration.capture` reads. It extends the plan format of
-:func:`hil.capture.load_plan` (its ``[[position]]`` tables, ``turntable_deg`` and ``samples``,
-are read the same way) with a ``[calibration]`` table::
+A plan is a TOML file that :mod:`calibration.capture` reads. It is the one plan format of
+:func:`hil.capture.plan_steps` (its ``[[position]]`` tables, ``turntable_deg`` and ``samples``,
+are read by the same code), with a ``[calibration]`` table that ``hil capture`` and
+``hil field run`` ignore, so one file runs under every command::
 
     name = "calibration, 8 positions"
 
@@ -46,7 +47,7 @@ from pathlib import Path
 
 import tomli_w
 
-from hil.capture import PlanStep
+from hil.capture import PlanStep, plan_steps
 from hil.device import Device
 from hil.errors import InputError
 from hil.tomlcheck import Field, check_table, read_toml
@@ -208,31 +209,23 @@ _CAL_SCHEMA = {"frames_per_position": Field("int", lo=1, hi=100000, unit="frames
 _WEATHER_SCHEMA = {"temperature_c": Field("floats", length=2, lo=-100.0, hi=100.0, unit="C"),
                    "pressure_hpa": Field("floats", length=2, lo=0.0, hi=1200.0, unit="hPa"),
                    "humidity_pct": Field("floats", length=2, lo=0.0, hi=100.0, unit="%")}
-_POS_SCHEMA = {"turntable_deg": Field("float", required=True, lo=-3600.0, hi=3600.0, unit="deg"),
-               "samples": Field("int", lo=1, hi=100000, unit="frames at this position")}
 
 
 def load_plan(path) -> CalibrationPlan:
     """Read and check a calibration plan (module docstring); PlanError naming file and key."""
     path = Path(path)
     data = read_toml(path, PlanError)
-    top = check_table(data, {"position": Field("tables", required=True), "calibration": Field("table"),
-                             "name": Field("str"), "description": Field("str")}, "", path, PlanError)
-    cal = check_table(top.get("calibration", {}), _CAL_SCHEMA, "calibration", path, PlanError)
+    raw_cal = data.get("calibration", {})
+    cal = check_table(raw_cal if isinstance(raw_cal, dict) else {}, _CAL_SCHEMA, "calibration", path, PlanError)
+    steps = plan_steps(data, path, PlanError, default_samples=int(cal.get("frames_per_position", 1)))
     w = check_table(cal.get("weather", {}), _WEATHER_SCHEMA, "calibration.weather", path, PlanError)
-    if not top["position"]:
-        raise PlanError("at least one [[position]] is needed", file=path, field="position")
-    default_frames = int(cal.get("frames_per_position", 1))
-    angles, frames = [], []
-    for i, table in enumerate(top["position"]):
-        p = check_table(table, _POS_SCHEMA, f"position[{i}]", path, PlanError)
-        angles.append(float(p["turntable_deg"]))
-        frames.append(int(p.get("samples", default_frames)))
+    angles = [s.turntable_deg for s in steps]
+    frames = [s.samples for s in steps]
     try:
         weather = WeatherLimits(**{k: tuple(v) for k, v in w.items()})
         return CalibrationPlan(tuple(angles), tuple(frames), dwell_s=float(cal.get("dwell_s", 2.0)),
                                period_s=float(cal.get("period_s", 1.0)), tilt_reads=int(cal.get("tilt_reads", 10)),
-                               weather=weather, name=top.get("name", ""), description=top.get("description", ""))
+                               weather=weather, name=data.get("name", ""), description=data.get("description", ""))
     except PlanError as exc:
         raise PlanError(exc.message, file=path, field=exc.field) from None
 

@@ -70,19 +70,31 @@ _STEP_SCHEMA = {"turntable_deg": Field("float", required=True, lo=-3600.0, hi=36
                 "samples": Field("int", lo=1, hi=10_000_000, unit="samples at this position")}
 
 
+#: The top level of a plan file. One format for every command: ``[[position]]`` tables, a name
+#: and a description; a ``[calibration]`` table (calibration.plan) is read by the calibration
+#: and ignored by ``hil capture`` and ``hil field run``.
+_PLAN_SCHEMA = {"position": Field("tables", required=True), "name": Field("str"), "description": Field("str"),
+                "calibration": Field("table")}
+
+
+def plan_steps(data: dict, path, error: type[InputError] = None, default_samples: int = 1) -> list[PlanStep]:
+    """The ``[[position]]`` steps of a plan file's parsed TOML ``data``, checked; ``error``
+    (default PlanFileError) names the file, key and expectation."""
+    error = error or PlanFileError
+    top = check_table(data, _PLAN_SCHEMA, "", path, error)
+    if not top["position"]:
+        raise error("at least one [[position]] is needed", file=path, field="position")
+    steps = []
+    for i, table in enumerate(top["position"]):
+        s = check_table(table, _STEP_SCHEMA, f"position[{i}]", path, error)
+        steps.append(PlanStep(float(s["turntable_deg"]), int(s.get("samples", default_samples))))
+    return steps
+
+
 def load_plan(path) -> list[PlanStep]:
     """Read and check a plan file; PlanFileError naming the file, key and expectation."""
     path = Path(path)
-    data = read_toml(path, PlanFileError)
-    top = check_table(data, {"position": Field("tables", required=True), "name": Field("str"),
-                             "description": Field("str")}, "", path, PlanFileError)
-    if not top["position"]:
-        raise PlanFileError("at least one [[position]] is needed", file=path, field="position")
-    steps = []
-    for i, table in enumerate(top["position"]):
-        s = check_table(table, _STEP_SCHEMA, f"position[{i}]", path, PlanFileError)
-        steps.append(PlanStep(float(s["turntable_deg"]), int(s.get("samples", 1))))
-    return steps
+    return plan_steps(read_toml(path, PlanFileError), path)
 
 
 def expand_plan(plan: list[PlanStep] | None, samples: int | None) -> list[float | None]:

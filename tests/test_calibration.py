@@ -172,6 +172,14 @@ def test_plan_file_round_trip_reversals_and_checks(tmp_path):
     bad.write_text("[calibration]\nframes_per_positon = 3\n[[position]]\nturntable_deg = 0.0\n")
     with pytest.raises(PlanError, match="frames_per_positon"):
         load_plan(bad)
+    # one plan format: the calibration's file runs under hil capture and hil field run too
+    # (they read its [[position]] tables with the same code and ignore [calibration])
+    from field.plans import load_plan_file
+    from hil.capture import load_plan as load_capture_plan
+
+    steps = load_capture_plan(path)
+    assert [(s.turntable_deg, s.samples) for s in steps] == list(zip(plan.positions, plan.frames))
+    assert load_plan_file(path).steps == tuple(steps)
     assert WeatherLimits(humidity_pct=(0.0, 50.0)).violations(
         {"temperature_c": 8.0, "pressure_hpa": 990.0, "humidity_pct": 60.0}) == [
         "humidity_pct 60.0 outside the plan's [0, 50] %"]
