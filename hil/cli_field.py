@@ -113,7 +113,6 @@ def run(
     """Take, solve and record a field session (Ctrl-C ends it cleanly with its summary)."""
     from field.console import LiveView
     from field.runner import RunConfig, field_twin, run_session, solving_device
-    from hil.device import load_device
     from mocks.twin import Faults, select_devices
 
     previous = _sigterm_as_interrupt()
@@ -122,7 +121,7 @@ def run(
                            frame_every=1 if all_frames else frames_every, recording=recording, overwrite=overwrite,
                            frame_png=png)
         config.check()
-        dev = load_device(device) if device else None
+        dev = load_or_none(device)
         connections = {} if dev is None else dev.tables.get("connections", {})
         view = LiveView(console) if live else None
         if mock or not connections:
@@ -229,6 +228,7 @@ def calibrate(
 
 
 def load_or_none(path: Optional[Path]):
+    """The device file at ``path``, or None."""
     from hil.device import load_device
 
     return load_device(path) if path else None
