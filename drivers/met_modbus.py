@@ -12,7 +12,9 @@ A map file (``drivers/maps/*.toml``, or any path) has ``model``, ``default_unit`
 * ``unavailable``: raw values meaning "not available" (numbers, or ``"nan"``) -> DeviceFault.
 
 A new sensor is a new TOML file; no code. Ports: ``socket://HOST:PORT`` (RTU framing over TCP,
-e.g. a serial-to-Ethernet bridge or the emulator) or a serial device path (RTU on the line).
+e.g. a serial-to-Ethernet bridge or :mod:`mocks.modbus_emulators`) or any pyserial port, a
+device path or ``sim://NAME`` (RTU on the line, pymodbus's ModbusSerialClient;
+:mod:`mocks.modbus_serial_emulator` emulates one).
 """
 
 from __future__ import annotations
@@ -257,9 +259,20 @@ class ModbusMetSensor(MetSensor):
                 pass
 
     # --------------------------------------------------------------------- reading
+    def wire_time_s(self) -> float:
+        """Time (s) the longest span's request and answer take on a serial line: RTU frames of 8
+        and 5 + 2 n bytes, each byte a start bit, the data bits, a parity bit unless "N" and the
+        stop bits, at the line's baud rate. 0 over TCP (``socket://``)."""
+        if self.port.startswith("socket://"):
+            return 0.0
+        n = max(count for _, _, count, _ in self._spans())
+        st = self.settings
+        return (8 + 5 + 2 * n) * (1 + st.bytesize + (st.parity != "N") + st.stopbits) / st.baudrate
+
     def worst_case_s(self, timeout_s: float) -> float:
-        """Longest a :meth:`read` can take (s) per request span: all attempts time out, plus backoffs."""
-        return self.attempts * timeout_s + self.backoff_s * (2 ** (self.attempts - 1) - 1)
+        """Longest a :meth:`read` can take (s) per request span: every attempt gets a (corrupt)
+        answer on the wire and then times out, plus the backoffs."""
+        return self.attempts * (timeout_s + self.wire_time_s()) + self.backoff_s * (2 ** (self.attempts - 1) - 1)
 
     def _read_span(self, function: int, start: int, count: int, timeout_s: float) -> list[int]:
         if self._client is None:

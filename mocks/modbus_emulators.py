@@ -29,10 +29,23 @@ from pymodbus.simulator import DataType, SimData, SimDevice
 from drivers.met_modbus import RegisterMap, encode_field
 from mocks.faults import FaultBook
 
-__all__ = ["MetModbusEmulator", "MODBUS_FAULTS", "free_port"]
+__all__ = ["MetModbusEmulator", "MODBUS_FAULTS", "free_port", "encoded_registers"]
 
 MODBUS_FAULTS = ("silence", "slow", "bad_checksum", "truncate", "stuck")
 logging.getLogger("pymodbus").setLevel(logging.CRITICAL)
+
+
+def encoded_registers(regmap: RegisterMap, values: dict, function: int | None = None) -> dict[int, int]:
+    """Register address -> 16-bit value of every field of ``regmap`` (of Modbus ``function`` 3
+    or 4 only, when given) holding ``values`` (C, hPa, %; a missing or None value -> the map's
+    "unavailable" sentinel), as the sensor would."""
+    out: dict[int, int] = {}
+    for f in regmap.fields.values():
+        if function is not None and f.function != function:
+            continue
+        for k, word in enumerate(encode_field(f, values.get(f.name))):
+            out[f.address + k] = word
+    return out
 
 
 def free_port() -> int:
@@ -86,11 +99,8 @@ class MetModbusEmulator:
         with self.lock:
             stuck = "stuck" in self.faults
         if not stuck:
-            values = self.met_source()
-            for f in self.regmap.fields.values():
-                regs = encode_field(f, values.get(f.name))
-                i = f.address - start_address
-                registers[i:i + len(regs)] = regs
+            for a, word in encoded_registers(self.regmap, self.met_source()).items():
+                registers[a - start_address] = word
         return None
 
     def start(self) -> "MetModbusEmulator":

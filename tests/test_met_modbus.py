@@ -1,5 +1,7 @@
-"""Modbus RTU met sensor: register maps, byte-exact frames, and the driver against the pymodbus
-emulator (127.0.0.1 only) with faults injected.
+"""Modbus RTU met sensor: register maps, byte-exact frames, and the driver against two
+emulators with faults injected: the pymodbus server behind a proxy (RTU over TCP, 127.0.0.1
+only; pymodbus's ModbusTcpClient) and an RTU slave on an emulated serial line (``sim://``;
+pymodbus's ModbusSerialClient through pyserial, as on RS-485).
 
 Timing bounds as in test_serial_emulators: worst_case_s(timeout) per request span, +0.25 s
 slack here (pymodbus' own connect/teardown on a shared 2-core machine).
@@ -15,6 +17,7 @@ from drivers.connections import ConnectionConfigError, open_connection
 from drivers.met_modbus import (MapError, ModbusMetSensor, RegisterField, decode_field, encode_field,
                                 load_map, modbus_crc)
 from mocks.modbus_emulators import MetModbusEmulator
+from mocks.modbus_serial_emulator import MetRtuSerialEmulator
 
 SLACK_S = 0.25
 H = bytes.fromhex
@@ -83,16 +86,18 @@ def test_user_map_from_toml_file(tmp_path):
 
 
 # ------------------------------------------------------------------------ end to end
-@pytest.fixture(params=["vaisala_ptu300", "wxt536"])
+@pytest.fixture(params=[("vaisala_ptu300", "tcp"), ("wxt536", "tcp"), ("vaisala_ptu300", "serial"),
+                        ("wxt536", "serial")], ids=lambda p: "-".join(p))
 def met(request):
-    regmap = load_map(request.param)
+    name, transport = request.param
+    regmap = load_map(name)
     state = {"temperature_c": -5.03, "pressure_hpa": 990.1, "humidity_pct": 40.2}
-    emu = MetModbusEmulator(regmap, lambda: dict(state)).start()
-    drv = ModbusMetSensor("met", emu.url, regmap, attempts=3, backoff_s=0.02)
-    drv.connect()
-    yield emu, drv, state, regmap
-    drv.close()
-    emu.stop()
+    emulator = (MetModbusEmulator if transport == "tcp" else MetRtuSerialEmulator)(regmap, lambda: dict(state))
+    with emulator as emu:  # the driver's default line, 9600 8N1, is the serial emulator's
+        drv = ModbusMetSensor("met", emu.url, regmap, attempts=3, backoff_s=0.02)
+        drv.connect()
+        yield emu, drv, state, regmap
+        drv.close()
 
 
 def _tol(regmap):
@@ -145,10 +150,10 @@ def test_persistent_fault_raises(met, fault, error):
     emu, drv, state, regmap = met
     emu.inject(fault)
     err, dt = _timed(lambda: drv.read(0.2))
-    assert type(err) is error and "met (socket://127.0.0.1:" in str(err)
+    assert type(err) is error and f"met ({emu.url})" in str(err)
     assert [e[1] for e in drv.events].count("retry") == 2
-    if error is DeviceTimeout:
-        assert drv.worst_case_s(0.2) - 0.01 <= dt <= drv.worst_case_s(0.2) + SLACK_S
+    if error is DeviceTimeout:  # at least every attempt's timeout and the backoffs
+        assert drv.worst_case_s(0.2) - drv.attempts * drv.wire_time_s() - 0.01 <= dt <= drv.worst_case_s(0.2) + SLACK_S
     else:
         assert dt <= drv.worst_case_s(0.2) + SLACK_S
 
