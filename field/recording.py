@@ -151,7 +151,8 @@ class Recorder:
     # ----------------------------------------------------------------------- static parts
     def _static(self, site, reference, plan) -> None:
         rr = self.rr
-        lines = ["# Field session", ""]
+        lines = ["# Field session", "", f"solved with the device **{self.device.name}**"
+                 + (f" ({self.device.source})" if self.device.source else "")]
         if plan is not None:
             lines.append(f"plan: **{plan.name}** ({plan.source}): " + ", ".join(
                 f"{s.samples} at {s.turntable_deg:g} deg" for s in plan.steps))
