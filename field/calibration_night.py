@@ -108,13 +108,15 @@ def surveyed_reference(twin, seed: int, sigma_arcsec: float = REFERENCE_SIGMA_AR
 
 def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="paper",
                          plan: CalibrationPlan | None = None, reference_sigma_arcsec: float = REFERENCE_SIGMA_ARCSEC,
-                         crossval: bool = True, overwrite: bool = False, capture_progress=None,
-                         fit_progress=None) -> CalibrationNight:
+                         crossval: bool = True, report: bool = True, overwrite: bool = False,
+                         capture_progress=None, fit_progress=None) -> CalibrationNight:
     """Capture the calibration night of the field head (``seed``) into ``OUT/session``, solve it
     with the ``reference`` gauge (calibration.fit) and write ``OUT/calibrated.toml`` with its
     fit archive and ``OUT/calibration_night.json`` (what was done, and the result against the
     twin's truth). The calibrated device file is what ``hil field run --calibration`` takes.
-    reference_sigma_arcsec: the survey error of the pillar's reference (0: exact).
+    reference_sigma_arcsec: the survey error of the pillar's reference (0: exact). report: also
+    write the calibration report (:func:`calibration.report.write_report`: residuals against
+    the noise floor, projection uncertainty, cross-validation; PNG plots) to ``OUT/report``.
 
     capture_progress(done, total, line, stars) and fit_progress(stage, done, total) are the
     callbacks of calibration.capture and calibration.fit."""
@@ -148,5 +150,9 @@ def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="
               "fit_file": fit_path.name, "warnings": list(res.warnings),
               "turntable_zero_sigma_arcsec": None if zero is None else zero[1] * 3600.0,
               "truth": truth}
+    if report:
+        from calibration.report import write_report
+
+        record["report"] = str(write_report(dev_path, out / "report", rerun=False).markdown.relative_to(out))
     (out / SUMMARY_FILE).write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
     return CalibrationNight(out, dev_path, fit_path, rep, res, truth)

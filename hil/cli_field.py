@@ -179,6 +179,7 @@ def calibrate(
     reference_sigma: float = typer.Option(0.3, "--reference-sigma", min=0.0,
                                           help="1-sigma of the pillar's surveyed reference azimuth (arcsec; 0: exact)."),
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
+    report: bool = typer.Option(True, "--report/--no-report", help="Write the calibration report (PNG plots) to OUT/report."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a calibration session already in --out."),
     json_out: bool = typer.Option(False, "--json", help="Print the calibration night's record as JSON."),
 ):
@@ -206,7 +207,7 @@ def calibrate(
 
             night = calibrate_field_head(out_dir, seed=seed, device=load_or_none(device), budget=budget,
                                          bias=parse_bias(bias), plan=plan, reference_sigma_arcsec=reference_sigma,
-                                         crossval=crossval, overwrite=overwrite,
+                                         crossval=crossval, report=report, overwrite=overwrite,
                                          capture_progress=captured, fit_progress=fitting)
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
@@ -223,6 +224,8 @@ def calibrate(
               f"{t['reference_survey_error_arcsec']:+.2f}\"", highlight=False)
     for w in record["warnings"]:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
+    if record.get("report"):
+        out.print(f"report: {night.folder / record['report']}", highlight=False)
     out.print(f"wrote {night.device_file}; next: hil field run --mock --seed {seed} --calibration {night.device_file} "
               f"--out SESSION", highlight=False)
 

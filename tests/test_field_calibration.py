@@ -82,6 +82,7 @@ def test_command_line_calibrates_and_a_wrong_calibration_is_refused(tmp_path):
     assert "turn about Z_B" in r.output and "hil field run --mock --seed 1 --calibration" in r.output
     record = json.loads((tmp_path / "cal" / SUMMARY_FILE).read_text())
     assert record["samples"] == 12 and record["gauge"] == "reference"
+    assert (tmp_path / "cal" / record["report"]).exists() and list((tmp_path / "cal" / "report").glob("*.png"))
     assert load_device(tmp_path / "cal" / "calibrated.toml").cameras[0].name == "cam0"
 
     nominal = nominal_device()
