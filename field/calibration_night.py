@@ -35,7 +35,7 @@ sits on the pillar's turntable (``seated``: Z_B along the table axis, the body f
 calibration.fit defines), and the exposure is the calibration twin's 0.5 s (the paper's
 centroid noise, calibration.capture).
 
-On seeds 1-3 (8 positions x 10 frames, 80 samples, 20-25 s) with an exact reference, the
+On seeds 1-3 (8 positions x 10 frames, 80 samples, 22-34 s) with an exact reference, the
 head's turn about Z_B goes from -0.94/-0.82/+0.15" (nominal) to -0.14/-0.09/+0.07" (calibrated;
 the turntable zero's 1-sigma is 0.10"); the reference's survey error adds to that. The
 inclinometer bias comes out within 0.32" of the truth: the platform wanders during the

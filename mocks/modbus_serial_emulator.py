@@ -7,10 +7,11 @@ included, as it would over RS-485.
 with :func:`mocks.serial_emulators.register`, it answers "read holding registers" (3) and "read
 input registers" (4) requests addressed to its unit with the registers of its map, refilled
 from ``met_source()`` (:func:`mocks.modbus_emulators.encoded_registers`) and 0 for the
-registers between fields (each function reads its own table). Requests for other units get no answer (an RS-485 bus); a frame with
-a bad CRC is dropped; another function code gets exception 1, a register past the map's end
-exception 2. The faults and :meth:`disconnect` are the serial emulators' (``stuck`` freezes
-the registers). As a context manager it registers itself and ``url`` is its port.
+registers between fields (each function reads its own table). Requests for other units get
+no answer (an RS-485 bus); a frame with a bad CRC is dropped; another function code gets
+exception 1, a register past the map's end exception 2. The faults and :meth:`disconnect` are
+the serial emulators' (``stuck`` keeps the last registers). As a context manager it registers
+itself and ``url`` is its port.
 """
 
 from __future__ import annotations
