@@ -11,7 +11,7 @@ cannot see it either: a turn of all the mounts about Z_B is a gauge freedom of t
 (calibration.fit, step 6). Only a surveyed azimuth can fix it. So, as in practice, the head is
 calibrated against a reference before the field night, with the ``reference`` gauge.
 
-Where. :data:`CALIBRATION_NIGHT` is a surveyed pillar 3 km from the field site, two nights
+Where. :data:`CALIBRATION_NIGHT` is a surveyed pillar 4 km from the field site, two nights
 before the field session. It has its own true deflection, its own deflection-data error (a new
 draw of the budget's item A), and its own surveyed geodetic azimuth of X_B at turntable 0. The
 calibration converts that reference to astronomic with the pillar's deflection data (eq. 12:
@@ -55,7 +55,7 @@ from calibration.fit import CalibrationResult, FitOptions, calibrate_session
 from calibration.plan import CalibrationPlan, make_plan
 from mocks.world import Site, WorldSettings
 
-#: The calibration pillar: a surveyed site 3 km south-east of the field site (true deflection
+#: The calibration pillar: a surveyed site 4 km south-east of the field site (true deflection
 #: xi 1.0", eta -2.0"), two nights before the field session, X_B at turntable 0 towards 12.3 deg.
 CALIBRATION_NIGHT = WorldSettings(site=Site(43.0 + 49.0 / 60.0, 125.0 + 26.0 / 60.0, 230.0, 1.0, -2.0),
                                   start_utc="2014-10-08T13:00:00Z", azimuth0_deg=12.3)
@@ -63,7 +63,7 @@ CALIBRATION_NIGHT = WorldSettings(site=Site(43.0 + 49.0 / 60.0, 125.0 + 26.0 / 6
 NIGHT_SEED_OFFSET = 1000
 #: 1-sigma (arcsec) of the pillar's surveyed azimuth of X_B at turntable 0.
 REFERENCE_SIGMA_ARCSEC = 0.3
-#: The default plan: 8 turntable positions (4 angles, each with its reversal) x 10 frames.
+#: The default plan: 8 turntable positions 45 deg apart, in reversal pairs, x 10 frames.
 DEFAULT_POSITIONS, DEFAULT_FRAMES = 8, 10
 SUMMARY_FILE = "calibration_night.json"
 DEVICE_FILE = "calibrated.toml"
