@@ -215,7 +215,7 @@ def load_plan(path) -> CalibrationPlan:
     """Read and check a calibration plan (module docstring); PlanError naming file and key."""
     path = Path(path)
     data = read_toml(path, PlanError)
-    raw_cal = data.get("calibration", {})
+    raw_cal = data.get("calibration", {})  # not a table: plan_steps below says so, naming the key
     cal = check_table(raw_cal if isinstance(raw_cal, dict) else {}, _CAL_SCHEMA, "calibration", path, PlanError)
     steps = plan_steps(data, path, PlanError, default_samples=int(cal.get("frames_per_position", 1)))
     w = check_table(cal.get("weather", {}), _WEATHER_SCHEMA, "calibration.weather", path, PlanError)

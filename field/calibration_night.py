@@ -71,18 +71,21 @@ DEVICE_FILE = "calibrated.toml"
 
 @dataclass
 class CalibrationNight:
-    """What :func:`calibrate_field_head` made. ``truth``: the calibrated device scored against
-    the twin's true head (arcsec; a real head has no such numbers)."""
+    """What :func:`calibrate_field_head` made. ``record``: the contents of
+    ``calibration_night.json``."""
 
     folder: Path
     device_file: Path
     fit_file: Path
     capture: CaptureReport
     result: CalibrationResult
-    truth: dict
+    record: dict
 
-    def summary(self) -> dict:
-        return json.loads((self.folder / SUMMARY_FILE).read_text(encoding="utf-8"))
+    @property
+    def truth(self) -> dict:
+        """The calibrated device scored against the twin's true head (arcsec; a real head has
+        no such numbers)."""
+        return self.record["truth"]
 
 
 def pillar_twin(seed: int = 1, *, device=None, budget=None, bias="paper", clock: str = "fast", **twin_options):
@@ -155,4 +158,4 @@ def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="
 
         record["report"] = str(write_report(dev_path, out / "report", rerun=False).markdown.relative_to(out))
     (out / SUMMARY_FILE).write_text(json.dumps(record, indent=1) + "\n", encoding="utf-8")
-    return CalibrationNight(out, dev_path, fit_path, rep, res, truth)
+    return CalibrationNight(out, dev_path, fit_path, rep, res, record)

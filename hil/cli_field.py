@@ -112,7 +112,7 @@ def run(
 ):
     """Take, solve and record a field session (Ctrl-C ends it cleanly with its summary)."""
     from field.console import LiveView
-    from field.runner import RunConfig, field_twin, run_session, solving_device
+    from field.runner import RunConfig, run_session, run_twin_session, solving_device
     from mocks.twin import Faults, select_devices
 
     previous = _sigterm_as_interrupt()
@@ -127,16 +127,14 @@ def run(
         if mock or not connections:
             if clock not in ("fast", "realtime"):
                 raise ValueError(f"--clock must be fast or realtime, got {clock!r}")
-            twin = field_twin(seed, device=dev, budget=budget, clock=clock, faults=Faults.from_dict(parse_faults(fault)),
-                              bias=parse_bias(bias))
-            solve_with, solve_file = solving_device(twin.nominal, calibration)
+            faults = Faults.from_dict(parse_faults(fault))
             console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias}); "
-                          f"solving with {solve_file or 'the nominal device'}", highlight=False)
-            if solve_file is None:
+                          f"solving with {calibration or 'the nominal device'}", highlight=False)
+            if calibration is None:
                 console.print("[yellow]note:[/] the head's calibration errors stay in the result; "
                               "'hil field calibrate' first, then --calibration, removes them", highlight=False)
-            result = run_session(twin.devices(), out_dir, device=solve_with, device_file=solve_file, config=config,
-                                 site=twin.site_info(), reference=twin.reference_info(), truth_source=twin, view=view)
+            result = run_twin_session(out_dir, seed=seed, config=config, device=dev, budget=budget, clock=clock,
+                                      faults=faults, bias=parse_bias(bias), view=view, calibration=calibration)
         else:
             devices, _ = select_devices(dev, mock=False)
             solve_with, solve_file = solving_device(dev, calibration)
@@ -211,7 +209,7 @@ def calibrate(
                                          capture_progress=captured, fit_progress=fitting)
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
-    record = night.summary()
+    record = night.record
     if json_out:
         sys.stdout.write(json.dumps(record) + "\n")
         return
