@@ -3,7 +3,6 @@ it does not absorb, and the command line. The 1000-sample session solved with it
 test_field_recording.py."""
 
 import json
-import math
 import os
 from pathlib import Path
 
@@ -18,19 +17,26 @@ from hil.device import load_device, nominal_device, save_device
 def test_the_night_finds_the_turn_about_z_that_no_plan_cancels(field_calibration):
     night = field_calibration
     t = night.truth
-    zero_sigma = night.summary()["turntable_zero_sigma_arcsec"]
+    record = json.loads((night.folder / SUMMARY_FILE).read_text())  # as written to disk
+    assert record["truth"] == t
+    zero_sigma = record["turntable_zero_sigma_arcsec"]
+    head = field_twin(1)
     before, after = t["nominal_vs_true_arcsec"]["azimuth"], t["calibrated_vs_true_arcsec"]["azimuth"]
     # seed 1's head: the nominal device leaves -0.94" about Z_B (the four-position session's
     # azimuth error before calibration); the calibrated one only the reference's survey error
     # (one for one: the solved azimuths turn with the reference) and the turntable zero's error
-    assert before == pytest.approx(calibration_tilt_arcsec(field_twin(1).nominal, field_twin(1).true_device)[2])
+    assert before == pytest.approx(calibration_tilt_arcsec(head.nominal, head.true_device)[2])
     assert abs(before) > 0.5
-    assert 0.0 < zero_sigma < 0.3
+    # the stars fix the zero better than the survey does (its 0.3"): 80 samples, 8 positions
+    assert 0.0 < zero_sigma < record["reference_sigma_arcsec"]
     survey = t["reference_survey_error_arcsec"]
-    assert survey != 0.0 and abs(survey) < 4.0 * night.summary()["reference_sigma_arcsec"]
+    assert survey != 0.0 and abs(survey) < 4.0 * record["reference_sigma_arcsec"]
     assert after == pytest.approx(survey, abs=3.0 * zero_sigma)
-    # the horizontal part (what acts as an inclinometer bias) goes too
-    assert math.hypot(t["calibrated_vs_true_arcsec"]["b_rho"], t["calibrated_vs_true_arcsec"]["b_tau"]) < 0.3
+    # the horizontal part (what acts as an inclinometer bias) goes too: what is left is the
+    # error of Z_B, the fitted turntable axis (its 1-sigma per axis, tripled, plus the
+    # platform's 0.3" wander during the capture, PlatformModel); measured 0.10" and 0.15"
+    for k, (_, sigma) in zip(("b_rho", "b_tau"), night.result.shared["axis_tilt_arcsec"]):
+        assert abs(t["calibrated_vs_true_arcsec"][k]) <= 3.0 * sigma + 0.3
     # the inclinometer bias: the fit's 1-sigma, tripled, plus the platform's wander during the
     # capture (0.3" amplitude, PlatformModel), which the fit sees as a bias
     b = night.result.shared["bias_arcsec"]
