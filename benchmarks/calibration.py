@@ -3,11 +3,12 @@
 Run ``.venv/bin/python benchmarks/calibration.py [--positions 36] [--frames 5] [--seeds 4]``.
 
 1. **The big solve.** A twin (:func:`calibration.capture.calibration_twin`) whose true head is
-   off the nominal one by the issue's sizes (:func:`calibration.capture.offset_device`, seed
-   ``--seed``) is captured at ``--positions`` turntable positions (reversal order) x
-   ``--frames`` frames, and :func:`calibration.fit.calibrate_session` solves it. Printed: the
-   number of stars, parameters and residuals; the wall time of each stage (the issue's "solve
-   in <= 10 s" is the least-squares part: the robust fit, the final fit, the model choice and
+   off the nominal one by the sizes the calibration is specified for
+   (:func:`calibration.capture.offset_device`, seed ``--seed``) is captured at ``--positions``
+   turntable positions (reversal order) x ``--frames`` frames, and
+   :func:`calibration.fit.calibrate_session` solves it. Printed: the number of stars,
+   parameters and residuals; the wall time of each stage (the target "solve
+   in <= 10 s" is for the least-squares part: the robust fit, the final fit, the model choice and
    the covariance of all frames at once; the centroids of the frames, the plate-solve
    bootstrap, the identification and the cross-validation are listed apart); the model error
    against the true model over each field (17 x 13 grid, "cameras" azimuth gauge) with the
@@ -38,7 +39,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from calibration.capture import capture_twin_calibration, offset_device  # noqa: E402
-from calibration.fit import FitOptions, calibrate_session, cameras_in_camera_gauge  # noqa: E402
+from calibration.fit import FitOptions, calibrate_session  # noqa: E402
+from calibration.gauge import cameras_in_camera_gauge  # noqa: E402
 from calibration.model import field_grid, model_error_arcsec, projection_sigma_arcsec  # noqa: E402
 from calibration.plan import make_plan  # noqa: E402
 from hil.device import nominal_device  # noqa: E402

@@ -34,7 +34,6 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import InputError
-from hil.units import ARCSEC_PER_RAD
 
 #: Magnification of the residual vectors in the vector maps.
 ARROW_SCALE = 1000.0
@@ -48,7 +47,7 @@ class ReportError(InputError):
 
 def load_fit(path) -> dict:
     """The fit archive at ``path``; a calibrated device file's path finds its ``.fit.json``."""
-    from calibration.fit import fit_archive_path
+    from calibration.result import fit_archive_path
 
     path = Path(path)
     if path.suffix == ".toml":
