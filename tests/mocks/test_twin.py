@@ -1,5 +1,6 @@
 """The digital twin end to end: its frames against an independent sky, its error sources, its
-seeding, its faults, and the choice of devices.
+seeding, its faults and its file errors (how a command chooses the twin or real devices:
+tests/cli/test_open_devices.py).
 
 The reference path of the geometry test uses Skyfield (with JPL DE421 from skyfield-data and
 UT1 / polar motion from astropy-iers-data's finals2000A), this file's own frames, pinhole and
@@ -17,7 +18,6 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.base import Camera, DeviceTimeout, register_driver
 from hil.budget import load_budget
 from hil.capture import PlanStep, capture_session
 from hil.cli.common import open_devices
@@ -55,7 +55,7 @@ def _distort(cam, x, y):
 
 
 def _project(cam, v_body):
-    """Body unit vectors -> pixels (u, v) and a front mask, conventions.md 'Pixels'."""
+    """Body unit vectors -> pixels (u, v) and a front mask, docs/conventions.md 'Pixels'."""
     v_op = v_body @ _body_to_optical(cam).T
     front = v_op[:, 2] > 0
     z = np.where(front, v_op[:, 2], 1.0)
@@ -148,8 +148,8 @@ def test_frames_agree_with_independent_sky_and_recorded_truth(tmp_path):
     centroid is good to ~0.008 px = 0.13" per axis and a Wahba fit of >= 15 stars to ~0.04") of
     a twin with calibration errors, platform tilt, drift and vibration, without atmosphere;
     three samples at three turntable angles. Solved with Skyfield's apparent places, this file's
-    own camera model and SVD and the recorded truth (tilt, true device). Tolerance 0.2" (the
-    issue's), ~5x the expected solution noise (measured: 0.013-0.035" position, <= 0.028"
+    own camera model and SVD and the recorded truth (tilt, true device). Tolerance 0.2",
+    ~5x the expected solution noise (measured: 0.013-0.035" position, <= 0.028"
     azimuth)."""
     twin = build_twin(seed=11, world=WorldSettings(weather=WeatherModel.vacuum()), sensor=BRIGHT_SENSOR,
                       exposure_s=1.0, mag_limit=7.5, camera_options={"zero_point_e_per_s": 50 * 5.3e5})
@@ -510,73 +510,6 @@ def test_camera_clock_offset_fault(tmp_path):
     line = json.loads((tmp_path / "s" / "samples.jsonl").read_text())
     assert line["frame_utc"]["cam0"] != line["frame_utc"]["cam1"]
     assert line["truth"]["utc"] == line["frame_utc"]["cam1"]
-
-
-# ------------------------------------------------------------------------- device selection
-def test_select_devices_defaults_to_the_twin(tmp_path):
-    devices, twin = open_devices()
-    assert sorted(devices.cameras) == ["cam0", "cam1", "cam2"] and twin.nominal.camera_names == ["cam0", "cam1", "cam2"]
-    # every device is the twin's (its sim:// ports), none missing
-    insts = [*devices.cameras.values(), devices.inclinometer, devices.met, devices.turntable]
-    assert all(str(d.port).startswith("sim://") for d in insts), [d.port for d in insts]
-    # a device file without [connections] is simulated too, with its own cameras
-    dev = nominal_device(focal_length_mm=50.0)
-    path = save_device(dev, tmp_path / "head.toml")
-    devices, twin = open_devices(path)
-    assert twin.nominal.cameras[0].focal_length_mm == 50.0
-
-
-def _with_connections(tmp_path, driver: str, cameras=("cam0", "cam1", "cam2")):
-    path = save_device(nominal_device(), tmp_path / "head.toml")
-    text = path.read_text() + "".join(f'\n[connections.{c}]\ndriver = "{driver}"\nport = "sim://{c}"\n'
-                                      for c in cameras)
-    path.write_text(text)
-    return path
-
-
-def test_select_devices_unknown_driver_names_file_and_key(tmp_path):
-    path = _with_connections(tmp_path, "no-such-driver")
-    with pytest.raises(DeviceFileError) as exc:
-        open_devices(path)
-    msg = str(exc.value)
-    assert str(path) in msg and "connections.cam0.driver" in msg and "unknown driver 'no-such-driver'" in msg
-    devices, twin = open_devices(path, mock=True)  # --mock overrides the connections
-    assert twin.nominal.camera_names == ["cam0", "cam1", "cam2"]
-    assert sorted(devices.cameras) == ["cam0", "cam1", "cam2"]
-    assert all(str(c.port).startswith("sim://") for c in devices.cameras.values())
-
-
-class _FakeCamera(Camera):
-    """A camera that returns a dark frame (to show the registry path)."""
-
-    def __init__(self, name, config, device):
-        super().__init__(name, port=config.get("port"))
-
-    resolution = (16, 16)
-    exposure_s = 0.1
-    gain = 1.0
-
-    def set_exposure(self, seconds):
-        pass
-
-    def set_gain(self, gain):
-        pass
-
-    def trigger(self):
-        pass
-
-    def read_frame(self, timeout_s=5.0):
-        raise DeviceTimeout("no frame", device=self.name, port=self.port)
-
-
-def test_select_devices_uses_registered_drivers(tmp_path):
-    register_driver("test-fake-camera")(_FakeCamera)
-    devices, twin = open_devices(_with_connections(tmp_path, "test-fake-camera"))
-    assert twin is None and all(isinstance(c, _FakeCamera) for c in devices.cameras.values())
-    with pytest.raises(DeviceTimeout, match=r"^cam0 \(sim://cam0\): no frame$"):
-        devices.cameras["cam0"].capture()
-    with pytest.raises(DeviceFileError, match=r"no connection for camera\(s\) \['cam2'\]"):
-        open_devices(_with_connections(tmp_path, "test-fake-camera", ("cam0", "cam1")))
 
 
 def test_bad_device_and_budget_files_are_named(tmp_path):
