@@ -18,8 +18,9 @@ demo: $(STAMP)
 	$(VENV)/bin/hil field calibrate --out out/demo-calibration --overwrite
 	$(VENV)/bin/hil field run --mock --calibration out/demo-calibration/calibrated.toml --out out/demo --overwrite
 
+# On every core (pytest-xdist); tests sharing an expensive fixture stay on one worker (tests/conftest.py).
 test: $(STAMP)
-	$(VENV)/bin/pytest -q -p no:cacheprovider
+	$(VENV)/bin/pytest -q -p no:cacheprovider -n auto --dist loadgroup
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e ".[bench]"
