@@ -8,9 +8,10 @@ Enable it in ``tests/conftest.py``::
 
 * ``--hil FILE``: a device file whose ``[connections]`` name the real devices; without it the
   tests run against the digital twin (``mocks.twin``, seed ``--hil-seed``, default 0);
-* ``--hil-timeout S``: the per-test timeout of every test marked ``needs`` (default 300 s;
-  a test's own ``@pytest.mark.timeout`` wins), through pytest-timeout when it is installed and a
-  SIGALRM timer otherwise;
+* ``--hil-timeout S``: the timeout of the test function itself (not of its fixtures: opening the
+  devices has the drivers' own timeouts) for every test marked ``needs`` (default 300 s; a test's
+  own ``@pytest.mark.timeout`` wins), through pytest-timeout when it is installed and a SIGALRM
+  timer otherwise;
 * the marker ``@pytest.mark.needs("inclinometer", ...)``: the devices a test uses, among
   ``cameras``, ``inclinometer``, ``met``, ``turntable``; the test is skipped when one is not
   configured (a device file without that connection);
@@ -131,7 +132,7 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         t = _timeout_of(item)
         if t is not None:
-            item.add_marker(pytest.mark.timeout(t))
+            item.add_marker(pytest.mark.timeout(t, func_only=True))
 
 
 @pytest.hookimpl(hookwrapper=True)

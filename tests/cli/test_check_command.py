@@ -176,10 +176,13 @@ _TESTS = """
 
     @pytest.mark.needs("inclinometer")
     def test_hangs(hil_devices):
-        time.sleep(5)
+        time.sleep(60)
 """
 
 
+# --hil-timeout 5: the sync test's call takes about 0.3 s on a quiet machine and must not expire on
+# a busy one (it did at 1 s, load average 13); the hanging test sleeps 60 s, 12x the timeout, so a
+# pass means the timeout did not act. The timeout covers the test function only, not the fixtures.
 @pytest.mark.parametrize("timeouts", ["pytest-timeout", "sigalrm"])
 def test_plugin_runs_on_real_connections_skips_missing_devices_and_times_out(tmp_path, timeouts):
     head = save_device(nominal_device(), tmp_path / "head.toml")
@@ -190,10 +193,10 @@ def test_plugin_runs_on_real_connections_skips_missing_devices_and_times_out(tmp
     (tmp_path / "test_rig.py").write_text(textwrap.dedent(_TESTS))
     plugins = ["-p", "no:timeout"] if timeouts == "sigalrm" else []
     proc = subprocess.run([sys.executable, "-m", "pytest", "-p", "hil.cli.pytest_plugin", "-p", "no:cacheprovider",
-                           *plugins, "--hil", str(head), "--hil-timeout", "1", "-rs", "-q", "test_rig.py"],
-                          cwd=tmp_path, capture_output=True, text=True, timeout=110)
+                           *plugins, "--hil", str(head), "--hil-timeout", "5", "-rs", "-q", "test_rig.py"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=600)
     text = proc.stdout + proc.stderr
     assert "1 failed, 1 passed, 1 skipped" in text, text
     assert "needs turntable: not configured in" in text and "head.toml" in text
-    expired = "Timeout (>1.0s) from pytest-timeout" if timeouts == "pytest-timeout" else "no result after 1 s (--hil-timeout)"
+    expired = "Timeout (>5.0s) from pytest-timeout" if timeouts == "pytest-timeout" else "no result after 5 s (--hil-timeout)"
     assert "test_hangs" in text and expired in text

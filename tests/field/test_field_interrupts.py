@@ -207,17 +207,41 @@ def test_signals_through_the_command(tmp_path, case):
     err = stderr.decode()
     assert proc.returncode == (EXIT_TERMINATED if sig == signal.SIGTERM else EXIT_INTERRUPTED), err
     assert "Traceback" not in err
-    if times == 3:  # ends at once: the records are those a kill leaves, and the report reads them
-        assert "stopped at once" in err and not (out / "summary.json").exists()
+    if times == 3 and "stopped at once" in err:
+        # ends at once: the records are those a kill leaves, and the report reads them
+        assert not (out / "summary.json").exists()
         held = check_records(out, killed=True, recording_lag=8)
         from field.summary import write_summary
 
         s = write_summary(out)
         assert s["samples_recorded"] == len(held["lines"]) and s["fix_records"] == len(held["fixes"])
         return
+    # Three SIGINTs sent 0-50 ms apart may reach the handler as two (or one): Python runs a
+    # handler once for the signals of one kind that arrived before it could run, which happens on
+    # a busy machine; or the run may have ended before the third. Then the records are those of
+    # a graceful stop, checked below. The third request itself: test_third_request_stops_at_once.
     held = check_records(out)
     s = check_summary(out, held)
     assert s["run"]["signal"] == ("SIGTERM" if sig == signal.SIGTERM else "SIGINT")
     assert "interrupted before the first sample" not in err and "combined estimate" in stdout.decode()
     if times == 2:
         assert "again" in err  # the second request is acknowledged
+
+
+def test_third_request_stops_at_once():
+    """The requests counted one by one (the command's handler, called as the signals would call
+    it): the first two set the stop and say what comes next, the third raises KeyboardInterrupt
+    and puts the previous handlers back."""
+    notices = []
+    stop = threading.Event()
+    before = signal.getsignal(signal.SIGINT)
+    with runner.StopRequests(stop, notices.append) as requests:
+        assert signal.getsignal(signal.SIGINT) == requests._handler
+        requests._handler(signal.SIGINT, None)
+        assert stop.is_set() and requests.count == 1 and notices[-1].startswith("SIGINT: stopping")
+        requests._handler(signal.SIGTERM, None)
+        assert requests.count == 2 and notices[-1].startswith("SIGTERM again") and requests.signal == "SIGINT"
+        with pytest.raises(KeyboardInterrupt):
+            requests._handler(signal.SIGINT, None)
+        assert signal.getsignal(signal.SIGINT) == before and len(notices) == 2
+    assert signal.getsignal(signal.SIGINT) == before
