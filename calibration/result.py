@@ -19,9 +19,10 @@ from calibration.lsq import NoiseModel
 from calibration.model import CAMERA_PARAMS, CalibrationModel, StarObs, field_grid, projection_sigma_arcsec
 from calibration.options import CalibrationError
 from calibration.shared import final_covariance
+from calibration.verdict import judge
 from hil.camera import Camera
 from hil.device import Device
-from hil.session import json_default
+from hil.session import json_default, json_ready
 
 
 @dataclass
@@ -102,7 +103,8 @@ class CalibrationResult:
         return sorted(out, key=lambda t: -abs(t[2]))
 
     def to_json(self) -> dict:
-        """The fit archive (JSON-ready): what :mod:`calibration.report` draws."""
+        """The fit archive: what :mod:`calibration.report` draws (:meth:`save` writes it as strict
+        JSON, "no value" as null, with the verdict of :func:`calibration.verdict.judge`)."""
         grids = []
         for i, cam in enumerate(self.device.cameras):
             u, v, s = self.projection_sigma(i, (17, 13))
@@ -144,7 +146,9 @@ class CalibrationResult:
         device_path = Path(device_path)
         fit_path = Path(fit_path) if fit_path is not None else fit_archive_path(device_path)
         save_device(self.device, device_path)
-        fit_path.write_text(json.dumps(self.to_json(), default=json_default) + "\n", encoding="utf-8")
+        archive = json_ready(self.to_json())
+        archive["verdict"] = judge(archive).to_json()
+        fit_path.write_text(json.dumps(archive, allow_nan=False, default=json_default) + "\n", encoding="utf-8")
         return device_path, fit_path
 
 

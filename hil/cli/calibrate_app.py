@@ -127,7 +127,8 @@ def solve_cmd(
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
-    """Identify the stars, fit all frames at once, write the calibrated device file with uncertainties."""
+    """Identify the stars, fit all frames at once, write the calibrated device file with uncertainties;
+    end with the verdict PASS / WARN / FAIL and its reasons (exit code 0 for all three: the files are written)."""
     from calibration.fit import FitOptions, calibrate_session
     from calibration.report import summary
 
@@ -144,7 +145,7 @@ def solve_cmd(
         _fail(exc)
     s = summary(json.loads(fit_path.read_text(encoding="utf-8")))
     if json_out:
-        print_json({k: s[k] for k in ("cameras", "shared", "gauge", "fit", "crossval")})
+        print_json({k: s[k] for k in ("cameras", "shared", "gauge", "fit", "crossval", "verdict")})
         return
     f = s["fit"]
     out.print(f"{f['stars']} stars in {f['samples']} samples, {f['parameters']} parameters, {f['outliers']} outliers; "
@@ -161,6 +162,19 @@ def solve_cmd(
     for w in res.warnings:
         console.print(f"[yellow]warning:[/] {w}", highlight=False)
     out.print(f"wrote {dev_path} and {fit_path}", highlight=False)
+    print_verdict(s["verdict"])
+
+
+_VERDICT_STYLE = {"PASS": "bold green", "WARN": "bold yellow", "FAIL": "bold red"}
+
+
+def print_verdict(verdict: dict) -> None:
+    """The calibration's verdict (calibration.verdict) and the reasons of every WARN and FAIL."""
+    level = verdict["verdict"]
+    out.print(f"verdict: [{_VERDICT_STYLE[level]}]{level}[/]", highlight=False)
+    for r in verdict["reasons"]:
+        if r["level"] != "PASS":
+            out.print(f"  {r['level']} {r['check']}: {r['text']}", markup=False, highlight=False)
 
 
 @calibrate_app.command("report")
@@ -169,7 +183,7 @@ def report_cmd(
     out_dir: Path = typer.Option(..., "--out", help="Folder for report.md, PNG plots and calibration.rrd."),
     rerun: bool = typer.Option(True, "--rerun/--no-rerun", help="Also write the Rerun recording."),
 ):
-    """Residuals against the noise floor, vector maps, projection uncertainty, parameters, cross-validation."""
+    """Residuals against the noise floor, vector maps, projection uncertainty, parameters, cross-validation, verdict."""
     from calibration.report import write_report
 
     try:
@@ -178,3 +192,4 @@ def report_cmd(
         _fail(exc)
     out.print(f"wrote {files.markdown}, {len(files.plots)} plots" + (f", {files.rerun}" if files.rerun else ""),
               highlight=False)
+    print_verdict(files.verdict)

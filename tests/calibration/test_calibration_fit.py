@@ -176,7 +176,8 @@ def test_device_file_and_fit_archive(acceptance):
     report's (in the reference gauge it carries the turntable zero's uncertainty, a few tenths of
     an arcsecond over 8 positions), the [turntable] zero is the reference (gauge "reference":
     the session has one) to 1e-3", and the [uncertainty] table holds the full covariance (37 x 37: ten
-    parameters per camera and seven shared) that the fit archive also has."""
+    parameters per camera and seven shared) that the fit archive also has. The archive is strict
+    JSON (no NaN) and carries the verdict: PASS for this 8 x 8 capture of the specified offsets."""
     from calibration.report import summary
 
     res = acceptance["result"]
@@ -193,8 +194,9 @@ def test_device_file_and_fit_archive(acceptance):
     site = json.loads((acceptance["folder"] / "session.json").read_text())["site"]
     ref_astro = ref + site["dov_arcsec"][1] / 3600.0 * math.tan(math.radians(site["lat_deg"]))
     assert abs(dev.tables["turntable"]["zero_deg"] - ref_astro) * 3600 < 1e-3
-    fit = json.loads(acceptance["fit_path"].read_text())
+    fit = json.loads(acceptance["fit_path"].read_text(), parse_constant=lambda c: pytest.fail(f"non-strict JSON {c}"))
     assert fit["format"] == "celestial-hil calibration fit 1" and len(fit["stars"]["u"]) == len(res.stars)
+    assert fit["verdict"]["verdict"] == "PASS" == report["verdict"]["verdict"], fit["verdict"]
     assert fit_archive_path(acceptance["device_path"]) == acceptance["fit_path"]
 
 
