@@ -19,7 +19,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, print_json, sub_app
+from hil.cli.common import console, out, print_json, say, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -48,7 +48,7 @@ def plan_cmd(
     except HilError as exc:
         _fail(exc)
     for w in plan_warnings(plan):
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        say(w)
     out.print(f"wrote {out_file}: {len(plan.positions)} positions x {frames} frames = {plan.total_frames} samples, "
               f"about {plan.duration_s() / 60.0:.1f} min", highlight=False)
 
@@ -79,7 +79,7 @@ def capture_cmd(
     try:
         plan = load_plan(plan_file)
         for w in plan_warnings(plan):
-            console.print(f"[yellow]warning:[/] {w}", highlight=False)
+            say(w)
         nominal = load_device(device) if device else nominal_device()
         if mock:
             truth = load_device(true_device) if true_device else (
@@ -110,7 +110,7 @@ def capture_cmd(
             rep = capture_calibration(devices, plan, out_dir, progress=progress, overwrite=overwrite, **kwargs)
         console.print(f"recorded to {out_dir}: {rep.summary()}", highlight=False)
         for e in rep.errors[:10]:
-            console.print(f"[yellow]device error:[/] {e}", highlight=False)
+            say(e, "device error")
     except (HilError, ValueError) as exc:
         _fail(exc)
 
@@ -160,7 +160,7 @@ def solve_cmd(
     else:
         out.print(f"  inclinometer bias held at {b[0][0]:.2f}\", {b[1][0]:.2f}\" (not fitted)", highlight=False)
     for w in res.warnings:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        say(w)
     out.print(f"wrote {dev_path} and {fit_path}", highlight=False)
     print_verdict(s["verdict"])
 

@@ -38,6 +38,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
+from hil.cli.common import fail, say
 from hil.errors import HilError
 
 __all__ = ["check", "FAULTS", "parse_faults", "ConsoleView"]
@@ -186,12 +187,12 @@ def _verdict(result, out: Console, err: Console) -> None:
     fails = [(p, m) for p in result.phases for m in p.measurements if m.outcome.value == "fail"]
     errors = [p for p in result.phases if p.outcome.value == "error"]
     for p, m in fails:
-        out.print(f"FAIL {p.name}.{m.summary()}" + (f" [{m.note}]" if m.note else ""), highlight=False)
+        out.print(f"FAIL {p.name}.{m.summary()}" + (f" [{m.note}]" if m.note else ""), markup=False, highlight=False)
     for p in errors:
-        out.print(f"ERROR {p.name}: {p.error}", highlight=False)
+        out.print(f"ERROR {p.name}: {p.error}", markup=False, highlight=False)
     marg = result.marginals()
     if marg:
-        err.print(f"[yellow]warning:[/] marginal (within limits, close to them): {', '.join(marg)}", highlight=False)
+        say(f"marginal (within limits, close to them): {', '.join(marg)}", stream=err)
     ran = [p for p in result.phases if p.outcome.value != "skip"]
     skipped = [p.name for p in result.phases if p.outcome.value == "skip"]
     out.print(f"{result.outcome.value.upper()}: {len(ran)} phase(s) run in {result.duration_s:.1f} s"
@@ -255,8 +256,7 @@ def check(
         dev = twin.nominal if twin is not None else dev
         limits = load_limits(dev, budget, limits_file)
     except (HilError, ValueError) as exc:
-        err.print(f"[bold red]error:[/] {exc}", highlight=False)
-        raise typer.Exit(2)
+        fail(exc, stream=err)
     if list_limits:
         out.print(_limits_table(limits))
         raise typer.Exit(0)
@@ -277,8 +277,7 @@ def check(
         if record is not None or rrd is not None:
             write_rerun(result, rrd if rrd is not None else Path(record).with_suffix(".rrd"))
     except OSError as exc:
-        err.print(f"[bold red]error:[/] cannot write the record: {exc}", highlight=False)
-        raise typer.Exit(2)
+        fail(f"cannot write the record: {exc}", stream=err)
     if json_out:
         sys.stdout.write(json.dumps(rec, allow_nan=False) + "\n")
     else:

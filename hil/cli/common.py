@@ -9,14 +9,18 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 
 console = Console(stderr=True, soft_wrap=True, highlight=False)
 out = Console(soft_wrap=True, highlight=False)
 
 
 def sub_app(help: str) -> typer.Typer:
-    """A Typer (sub-)application with the suite's settings: no tracebacks, help when bare."""
-    return typer.Typer(help=help, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+    """A Typer (sub-)application with the suite's settings: no tracebacks, help when bare, and
+    help texts printed as written (``rich_markup_mode=None``: "[connections]" is the device
+    file's table, not a Rich tag)."""
+    return typer.Typer(help=help, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                       rich_markup_mode=None)
 
 
 def print_json(obj) -> None:
@@ -28,10 +32,16 @@ def print_json(obj) -> None:
     sys.stdout.flush()
 
 
-def fail(exc: Exception, code: int = 2):
+def fail(exc: Exception, code: int = 2, stream: Console | None = None):
     """Print ``error: ...`` (the exception names its file and field) and exit with ``code``."""
-    console.print(f"[bold red]error:[/] {exc}")
+    say(exc, "error", "bold red", stream)
     raise typer.Exit(code)
+
+
+def say(text, label: str = "warning", style: str = "yellow", stream: Console | None = None) -> None:
+    """Print ``label: text`` on ``stream`` (default: stderr), the label in ``style`` and the
+    text as it is: brackets in it (``[connections]``) are not read as Rich markup."""
+    (stream or console).print(f"[{style}]{label}:[/] {escape(str(text))}", highlight=False)
 
 
 def open_devices(device_file=None, mock: bool = False, seed: int = 0, **twin_options):

@@ -49,7 +49,7 @@ DRIVER_MODULES = ("drivers.inclinometer_ascii", "drivers.inclinometer_rion", "dr
                   "drivers.turntable_newport", "drivers.camera_opencv", "drivers.camera_depthai")
 _KINDS = ((Camera, "camera"), (Inclinometer, "inclinometer"), (MetSensor, "met"), (Turntable, "turntable"))
 
-DEVICE_OPT = typer.Option(None, "--device", "-d", help="Device file (TOML) with a \\[connections] table.")
+DEVICE_OPT = typer.Option(None, "--device", "-d", help="Device file (TOML) with a [connections] table.")
 MOCK_OPT = typer.Option(False, "--mock", help="Use the digital twin's devices instead of real ones.")
 SEED_OPT = typer.Option(0, "--seed", help="Seed of the twin (with --mock).")
 JSON_OPT = typer.Option(False, "--json", help="One JSON object per line.")

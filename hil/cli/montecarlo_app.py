@@ -21,7 +21,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, sub_app
+from hil.cli.common import console, out, say, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -54,7 +54,7 @@ def _base(budget_path: Optional[Path], latitude: str, mag: float, **readings):
 def _print_stats_rows(rows):
     out.print(f"{'case':58} {'M pos m':>9} {'MS pos m':>9} {'M az as':>8} {'MS az as':>8}")
     for label, st in rows:
-        out.print(f"{label[:58]:58} {st.pos_m:9.2f} {st.pos_ms:9.2f} {st.az_m:8.3f} {st.az_ms:8.3f}")
+        out.print(f"{label[:58]:58} {st.pos_m:9.2f} {st.pos_ms:9.2f} {st.az_m:8.3f} {st.az_ms:8.3f}", markup=False)
 
 
 def _run_points(points, trials: int, seed: int, workers: int, scheduler: Optional[str]):
@@ -143,7 +143,7 @@ def run_cmd(
     except (HilError, ValueError) as exc:
         _fail(exc)
     for n in notes:
-        console.print(f"[yellow]note:[/] {n}", highlight=False)
+        say(n, "note")
     _print_stats_rows([(f"{budget.name} ({protocol})", stats(tr))])
     console.print(f"report: {paths[0]} ({trials / dt:.0f} trials/s)")
 
