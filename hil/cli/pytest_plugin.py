@@ -91,8 +91,7 @@ def open_session(device_file=None, seed: int = 0) -> HilSession:
     else:
         device = load_device(device_file)
         if not device.tables.get("connections"):
-            raise pytest.UsageError(f"--hil {device_file}: the device file has no [connections] table; "
-                                    "without --hil the tests run on the digital twin")
+            raise pytest.UsageError(_no_connections(device_file))
         devices, twin = open_devices(device, mock=False)
     return HilSession(devices, device, twin, load_limits(device), CheckOptions(),
                       None if device_file is None else str(device_file))
@@ -112,8 +111,41 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "needs(*devices): devices the test uses (cameras, inclinometer, met, "
                                        "turntable); skipped when one is not configured; gets --hil-timeout")
     path = config.getoption("--hil", default=None)
-    if path is not None and not Path(path).is_file():
+    if path is not None:
+        check_device_file(path)
+
+
+def check_device_file(path) -> None:
+    """One :class:`pytest.UsageError` naming the file and what is wrong when ``--hil FILE`` cannot
+    be used: no such file, a device file that does not read (its field), no ``[connections]``,
+    or a connection its driver refuses (unknown driver or key, no port). Runs at configure time,
+    before any test, so a bad file is one message and not an error per test. The devices are
+    built, not connected: a port that does not answer is the tests' finding. Drivers that a
+    ``conftest.py`` registers must be registered by the rootdir's conftest (loaded before this)."""
+    from hil.errors import HilError
+
+    if not Path(path).is_file():
         raise pytest.UsageError(f"--hil {path}: no such device file")
+    from drivers.connections import open_device_set
+    from hil.cli.common import register_drivers
+    from hil.device import load_device
+
+    try:
+        device = load_device(path)
+    except HilError as exc:
+        raise pytest.UsageError(f"--hil {path}: not a usable device file: {exc}") from None
+    if not device.tables.get("connections"):
+        raise pytest.UsageError(_no_connections(path))
+    register_drivers()
+    try:
+        open_device_set(device)  # built, not connected (nothing to close)
+    except HilError as exc:
+        raise pytest.UsageError(f"--hil {path}: {exc}") from None
+
+
+def _no_connections(path) -> str:
+    return (f"--hil {path}: the device file has no [connections] table, so there is no real device to test; "
+            "add one (docs/formats.md) or run without --hil for the digital twin")
 
 
 def _timeout_of(item) -> float | None:
