@@ -19,7 +19,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, print_json, say, sub_app
+from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, print_json, refuse_existing, say, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -61,11 +61,11 @@ def capture_cmd(
     device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head)."),
     true_device: Optional[Path] = typer.Option(None, "--true-device", help="Twin only: the head as it really is (default: drawn from the budget)."),
     perturb: bool = typer.Option(False, "--perturb", help="Twin only: a true head off the nominal by the sizes the calibration is specified for (0.5 %, 20 px, arcmin, 10-30\")."),
-    seed: int = typer.Option(1, "--seed", help="Seed of the twin."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin."),
     site: Optional[tuple[float, float, float]] = typer.Option(None, "--site", help="Real devices: surveyed site lat_deg lon_deg height_m (WGS-84)."),
     dov: Optional[tuple[float, float]] = typer.Option(None, "--dov", help="Real devices: deflection of the vertical xi eta (arcsec)."),
     reference: Optional[float] = typer.Option(None, "--reference-azimuth", help="Real devices: surveyed geodetic azimuth of X_B at turntable 0 (deg)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing session in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Run the plan on the devices and record a session folder, with progress and live star counts."""
     import numpy as np
@@ -126,12 +126,15 @@ def solve_cmd(
     fix_bias: bool = typer.Option(False, "--fix-bias", help="Hold the inclinometer bias at the device file's value (single position)."),
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Identify the stars, fit all frames at once, write the calibrated device file with uncertainties;
     end with the verdict PASS / WARN / FAIL and its reasons (exit code 0 for all three: the files are written)."""
     from calibration.fit import FitOptions, calibrate_session
     from calibration.report import summary
+    from calibration.result import fit_archive_path
 
+    refuse_existing([out_file, fit_archive_path(out_file)], overwrite)
     try:
         opts = FitOptions(gauge=gauge, tangential=tangential, k2=k2, fix_bias=fix_bias, crossval=crossval)
 
@@ -182,10 +185,12 @@ def report_cmd(
     fit: Path = typer.Argument(..., help="Calibrated device file (or its .fit.json)."),
     out_dir: Path = typer.Option(..., "--out", help="Folder for report.md, PNG plots and calibration.rrd."),
     rerun: bool = typer.Option(True, "--rerun/--no-rerun", help="Also write the Rerun recording."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Residuals against the noise floor, vector maps, projection uncertainty, parameters, cross-validation, verdict."""
     from calibration.report import write_report
 
+    refuse_existing([out_dir / "report.md", out_dir / "report.json"], overwrite)
     try:
         files = write_report(fit, out_dir, rerun=rerun)
     except HilError as exc:

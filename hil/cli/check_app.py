@@ -38,7 +38,7 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from hil.cli.common import fail, say
+from hil.cli.common import SEED_DEFAULT, fail, say
 from hil.errors import HilError
 
 __all__ = ["check", "FAULTS", "parse_faults", "ConsoleView"]
@@ -209,7 +209,7 @@ def check(
     rrd: Optional[Path] = typer.Option(None, "--rrd", help="Where the Rerun recording goes (default: the record's path with .rrd)."),
     fault: List[str] = typer.Option([], "--fault", help="Twin fault NAME[=VALUE]: noisy-inclinometer, stuck-met, "
                                                          "backlash, hot-pixels, clock-offset (repeatable)."),
-    seed: int = typer.Option(0, "--seed", min=0, help="Seed of the twin."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", min=0, help="Seed of the twin."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="Error budget TOML (default: the paper's Table 1)."),
     limits_file: Optional[Path] = typer.Option(None, "--limits", help="Limits TOML overriding the device file's [limits]."),
     inclinometer_s: float = typer.Option(30.0, "--inclinometer-s", help="Inclinometer noise/stability time (s)."),

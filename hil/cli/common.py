@@ -11,6 +11,12 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+#: The default of every ``--seed`` (the twin's world, the Monte Carlo draws, the hardware tests'
+#: twin): one default, so that a command run without it agrees with the others.
+SEED_DEFAULT = 1
+#: The help text of ``--overwrite`` on every command that writes a folder or a device file.
+OVERWRITE_HELP = "Replace what --out already holds (without it an existing result is refused)."
+
 console = Console(stderr=True, soft_wrap=True, highlight=False)
 out = Console(soft_wrap=True, highlight=False)
 
@@ -38,13 +44,23 @@ def fail(exc: Exception, code: int = 2, stream: Console | None = None):
     raise typer.Exit(code)
 
 
+def refuse_existing(paths, overwrite: bool) -> None:
+    """Exit 2 (:func:`fail`) before any work when one of ``paths`` exists and ``overwrite`` is
+    not set: a typo in ``--out`` must not replace an earlier result."""
+    if overwrite:
+        return
+    found = [str(p) for p in paths if p.exists()]
+    if found:
+        fail(f"{found[0]} exists; pass --overwrite to replace it (or choose another --out)")
+
+
 def say(text, label: str = "warning", style: str = "yellow", stream: Console | None = None) -> None:
     """Print ``label: text`` on ``stream`` (default: stderr), the label in ``style`` and the
     text as it is: brackets in it (``[connections]``) are not read as Rich markup."""
     (stream or console).print(f"[{style}]{label}:[/] {escape(str(text))}", highlight=False)
 
 
-def open_devices(device_file=None, mock: bool = False, seed: int = 0, **twin_options):
+def open_devices(device_file=None, mock: bool = False, seed: int = SEED_DEFAULT, **twin_options):
     """``(DeviceSet, Twin or None)`` for a command: the twin (build_twin options) when ``mock`` or
     when the device file (path or Device) has no ``[connections]``, else its connections."""
     from hil.device import Device, load_device

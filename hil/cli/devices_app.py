@@ -35,7 +35,7 @@ from drivers.base import (Camera, DeviceError, DeviceSet, Inclinometer, Instrume
                           SystemClock, Turntable)
 from hil.cli.common import fail as _fail
 from hil.cli.common import out as _out
-from hil.cli.common import print_json, register_drivers, sub_app
+from hil.cli.common import SEED_DEFAULT, print_json, register_drivers, sub_app
 from hil.errors import HilError
 from hil.timescale import utc_iso
 
@@ -51,7 +51,7 @@ _KINDS = ((Camera, "camera"), (Inclinometer, "inclinometer"), (MetSensor, "met")
 
 DEVICE_OPT = typer.Option(None, "--device", "-d", help="Device file (TOML) with a [connections] table.")
 MOCK_OPT = typer.Option(False, "--mock", help="Use the digital twin's devices instead of real ones.")
-SEED_OPT = typer.Option(0, "--seed", help="Seed of the twin (with --mock).")
+SEED_OPT = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin (with --mock).")
 JSON_OPT = typer.Option(False, "--json", help="One JSON object per line.")
 TIMEOUT_OPT = typer.Option(2.0, "--timeout", help="Timeout of one reading (s).")
 MOCK_CAMERAS_OPT = typer.Option(False, "--mock-cameras", help="Cameras from the digital twin, the other devices "

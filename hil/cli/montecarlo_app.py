@@ -21,7 +21,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, say, sub_app
+from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, refuse_existing, say, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -29,8 +29,9 @@ montecarlo_app = sub_app("Monte Carlo error analysis (paper sections 3-4): paper
                          "sweeps, observing protocols.")
 
 TRIALS = typer.Option(10000, "--trials", "-n", help="Trials per scenario (the paper used 1000).")
-SEED = typer.Option(0, "--seed", help="Seed of all random draws (results do not depend on --workers).")
+SEED = typer.Option(SEED_DEFAULT, "--seed", help="Seed of all random draws (results do not depend on --workers).")
 OUT = typer.Option(Path("montecarlo-out"), "--out", help="Folder for the report, tables and figures.")
+OVERWRITE = typer.Option(False, "--overwrite", help=OVERWRITE_HELP)
 WORKERS = typer.Option(1, "--workers", help="Worker processes; > 1 runs on a local Dask cluster.")
 SCHEDULER = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:port).")
 LATITUDE = typer.Option("sphere", "--latitude", help="Latitude draw: sphere (uniform on the sphere) or uniform "
@@ -75,6 +76,7 @@ def paper(
     trials: int = TRIALS,
     seed: int = SEED,
     out_dir: Path = OUT,
+    overwrite: bool = OVERWRITE,
     workers: int = WORKERS,
     scheduler: Optional[str] = SCHEDULER,
     latitude: str = LATITUDE,
@@ -88,6 +90,7 @@ def paper(
     from hil.montecarlo.paper import analyse_paper
     from hil.montecarlo_report import fmt_cell, write_paper_report
 
+    refuse_existing([out_dir / "paper.md"], overwrite)
     try:
         base = _base(None, latitude, 7.0)
         t0 = time.perf_counter()
@@ -115,6 +118,7 @@ def run_cmd(
     trials: int = TRIALS,
     seed: int = SEED,
     out_dir: Path = OUT,
+    overwrite: bool = OVERWRITE,
     workers: int = WORKERS,
     scheduler: Optional[str] = SCHEDULER,
     latitude: str = LATITUDE,
@@ -129,6 +133,7 @@ def run_cmd(
     from hil.montecarlo.protocols import protocol_positions
     from hil.montecarlo_report import write_run_report
 
+    refuse_existing([out_dir / "run.md"], overwrite)
     try:
         scn = _base(budget, latitude, mag, calibration=calibration, refraction_error=refraction_error,
                     polar_motion=polar).with_(positions_deg=protocol_positions(protocol), label=str(budget))
@@ -155,6 +160,7 @@ def sweep(
     trials: int = typer.Option(4000, "--trials", "-n", help="Trials per point."),
     seed: int = SEED,
     out_dir: Path = OUT,
+    overwrite: bool = OVERWRITE,
     workers: int = WORKERS,
     scheduler: Optional[str] = SCHEDULER,
     latitude: str = LATITUDE,
@@ -164,8 +170,9 @@ def sweep(
     from hil.montecarlo.sweeps import SWEEPS, sweep_points
     from hil.montecarlo_report import write_sweep_report
 
+    names = SWEEPS if name == "all" else (name,)
+    refuse_existing([out_dir / f"sweep_{n}.md" for n in names], overwrite)
     try:
-        names = SWEEPS if name == "all" else (name,)
         base = _base(budget, latitude, 7.0)
         base = base.with_(budget=paper_budget(base.budget))
         points = {n: sweep_points(n, base) for n in names}
@@ -189,6 +196,7 @@ def protocols(
     trials: int = TRIALS,
     seed: int = SEED,
     out_dir: Path = OUT,
+    overwrite: bool = OVERWRITE,
     workers: int = WORKERS,
     scheduler: Optional[str] = SCHEDULER,
     latitude: str = LATITUDE,
@@ -197,6 +205,7 @@ def protocols(
     from hil.montecarlo.sweeps import protocol_points
     from hil.montecarlo_report import recommend_protocol, write_protocol_report
 
+    refuse_existing([out_dir / "protocols.md"], overwrite)
     try:
         base = _base(budget, latitude, 7.0)
         rows = _run_points(protocol_points(base.budget, base), trials, seed, workers, scheduler)

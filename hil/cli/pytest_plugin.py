@@ -7,7 +7,8 @@ Enable it in ``tests/conftest.py``::
 (or ``pytest -p hil.cli.pytest_plugin``). It adds:
 
 * ``--hil FILE``: a device file whose ``[connections]`` name the real devices; without it the
-  tests run against the digital twin (``mocks.twin``, seed ``--hil-seed``, default 0);
+  tests run against the digital twin (``mocks.twin``, seed ``--hil-seed``, default 1 as every
+  ``--seed`` of the ``hil`` command);
 * ``--hil-timeout S``: the per-test timeout of every test marked ``needs`` (default 300 s;
   a test's own ``@pytest.mark.timeout`` wins), through pytest-timeout when it is installed and a
   SIGALRM timer otherwise;
@@ -30,6 +31,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+
+from hil.cli.common import SEED_DEFAULT
 
 __all__ = ["HilSession", "DEVICE_NAMES", "open_session", "hil_session", "hil_devices", "hil_check"]
 
@@ -77,7 +80,7 @@ def _normalise(need: str) -> str:
     return n
 
 
-def open_session(device_file=None, seed: int = 0) -> HilSession:
+def open_session(device_file=None, seed: int = SEED_DEFAULT) -> HilSession:
     """Devices for the hardware tests: real ones from ``device_file``'s connections, else the twin.
     A ``device_file`` without ``[connections]`` is a usage error (nothing real to test)."""
     from hil.check.limits import load_limits
@@ -102,7 +105,8 @@ def pytest_addoption(parser):
     group = parser.getgroup("hil", "hardware-in-the-loop tests")
     group.addoption("--hil", action="store", default=None, metavar="FILE",
                     help="device file with [connections] of the real devices (default: the digital twin)")
-    group.addoption("--hil-seed", action="store", type=int, default=0, help="seed of the twin (default 0)")
+    group.addoption("--hil-seed", action="store", type=int, default=SEED_DEFAULT,
+                    help=f"seed of the twin (default {SEED_DEFAULT})")
     group.addoption("--hil-timeout", action="store", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                     help=f"timeout of each test marked 'needs' (default {DEFAULT_TIMEOUT_S:g} s)")
 
@@ -192,7 +196,7 @@ def pytest_runtest_call(item):
 def hil_session(request):
     """The devices of the hardware tests (the twin unless ``--hil FILE``), opened once."""
     sess = open_session(request.config.getoption("--hil", default=None),
-                        int(request.config.getoption("--hil-seed", default=0)))
+                        int(request.config.getoption("--hil-seed", default=SEED_DEFAULT)))
     yield sess
     sess.devices.close()
 

@@ -1,5 +1,5 @@
 """The calibration's verdict (calibration.verdict): PASS / WARN / FAIL and the reasons, on
-synthetic fit archives (tests/calibration/fit_archives.py) built to pass or to fail one check."""
+synthetic fit archives (tests/fit_archives.py) built to pass or to fail one check."""
 
 from __future__ import annotations
 

@@ -7,6 +7,7 @@ import re
 
 import pytest
 import typer
+from cli_commands import all_commands
 from typer.testing import CliRunner
 
 from hil.cli import app
@@ -16,30 +17,18 @@ from hil.errors import HilError
 BRACKETED = re.compile(r"\[[a-z_]+\]")
 
 
-def _commands(group, path=()):
-    for name, cmd in group.commands.items():
-        if hasattr(cmd, "commands"):  # a group (typer's own click classes)
-            yield from _commands(cmd, path + (name,))
-        else:
-            yield path + (name,), cmd
-
-
-def _all_commands():
-    return list(_commands(typer.main.get_command(app)))
-
-
 def test_the_tables_named_in_help_texts_exist():
     """The commands whose help names the device file's tables (the cases of issue 16) are there."""
-    words = {w for _, cmd in _all_commands() for p in cmd.params for w in BRACKETED.findall(getattr(p, "help", "") or "")}
+    words = {w for _, cmd in all_commands(app) for p in cmd.params for w in BRACKETED.findall(getattr(p, "help", "") or "")}
     assert {"[connections]", "[turntable]", "[limits]"} <= words
 
 
-@pytest.mark.parametrize("path", [p for p, cmd in _all_commands()
+@pytest.mark.parametrize("path", [p for p, cmd in all_commands(app)
                                   if any(BRACKETED.search(getattr(q, "help", "") or "") for q in cmd.params)
                                   or BRACKETED.search(cmd.help or "")], ids=" ".join)
 def test_help_prints_every_bracketed_word(path):
     """``hil ... --help`` prints every "[word]" its help texts contain."""
-    cmd = dict(_all_commands())[path]
+    cmd = dict(all_commands(app))[path]
     texts = [cmd.help or ""] + [getattr(q, "help", "") or "" for q in cmd.params]
     words = {w for t in texts for w in BRACKETED.findall(t)}
     r = CliRunner().invoke(app, [*path, "--help"], terminal_width=200)

@@ -289,7 +289,7 @@ def test_cli_run_sweep_and_protocols(cli, tmp_path):
 
     r = cli("run", PAPER_BUDGET, "--trials", 250, "--out", tmp_path / "run")
     assert r.exit_code == 0, r.output
-    assert "counted twice" in r.output and "250 trials, seed 0" in (tmp_path / "run" / "run.md").read_text()
+    assert "counted twice" in r.output and "250 trials, seed 1" in (tmp_path / "run" / "run.md").read_text()
     r = cli("sweep", "tilt", "--trials", 100, "--out", tmp_path / "sw")
     assert r.exit_code == 0, r.output
     assert (tmp_path / "sw" / "sweep_tilt.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

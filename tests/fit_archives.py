@@ -1,5 +1,5 @@
 """A small synthetic fit archive (the dict calibration.result.CalibrationResult.to_json writes)
-for the tests of the verdict and the report that need no capture: three cameras of the paper's
+for the tests of the verdict, the report and the calibrate commands that need no capture: three cameras of the paper's
 head, Gaussian residuals of a known sigma, a projection grid and cross-validation ratios chosen
 by the test."""
 
