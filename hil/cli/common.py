@@ -9,14 +9,24 @@ import sys
 
 import typer
 from rich.console import Console
+from rich.markup import escape
+
+#: The default of every ``--seed`` (the twin's world, the Monte Carlo draws, the hardware tests'
+#: twin): one default, so that a command run without it agrees with the others.
+SEED_DEFAULT = 1
+#: The help text of ``--overwrite`` on every command that writes a folder or a device file.
+OVERWRITE_HELP = "Replace what --out already holds (without it an existing result is refused)."
 
 console = Console(stderr=True, soft_wrap=True, highlight=False)
 out = Console(soft_wrap=True, highlight=False)
 
 
 def sub_app(help: str) -> typer.Typer:
-    """A Typer (sub-)application with the suite's settings: no tracebacks, help when bare."""
-    return typer.Typer(help=help, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False)
+    """A Typer (sub-)application with the suite's settings: no tracebacks, help when bare, and
+    help texts printed as written (``rich_markup_mode=None``: "[connections]" is the device
+    file's table, not a Rich tag)."""
+    return typer.Typer(help=help, no_args_is_help=True, add_completion=False, pretty_exceptions_enable=False,
+                       rich_markup_mode=None)
 
 
 def print_json(obj) -> None:
@@ -28,13 +38,29 @@ def print_json(obj) -> None:
     sys.stdout.flush()
 
 
-def fail(exc: Exception, code: int = 2):
+def fail(exc: Exception, code: int = 2, stream: Console | None = None):
     """Print ``error: ...`` (the exception names its file and field) and exit with ``code``."""
-    console.print(f"[bold red]error:[/] {exc}")
+    say(exc, "error", "bold red", stream)
     raise typer.Exit(code)
 
 
-def open_devices(device_file=None, mock: bool = False, seed: int = 0, **twin_options):
+def refuse_existing(paths, overwrite: bool) -> None:
+    """Exit 2 (:func:`fail`) before any work when one of ``paths`` exists and ``overwrite`` is
+    not set: a typo in ``--out`` must not replace an earlier result."""
+    if overwrite:
+        return
+    found = [str(p) for p in paths if p.exists()]
+    if found:
+        fail(f"{found[0]} exists; pass --overwrite to replace it (or choose another --out)")
+
+
+def say(text, label: str = "warning", style: str = "yellow", stream: Console | None = None) -> None:
+    """Print ``label: text`` on ``stream`` (default: stderr), the label in ``style`` and the
+    text as it is: brackets in it (``[connections]``) are not read as Rich markup."""
+    (stream or console).print(f"[{style}]{label}:[/] {escape(str(text))}", highlight=False)
+
+
+def open_devices(device_file=None, mock: bool = False, seed: int = SEED_DEFAULT, **twin_options):
     """``(DeviceSet, Twin or None)`` for a command: the twin (build_twin options) when ``mock`` or
     when the device file (path or Device) has no ``[connections]``, else its connections."""
     from hil.device import Device, load_device

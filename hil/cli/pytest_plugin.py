@@ -7,7 +7,8 @@ Enable it in ``tests/conftest.py``::
 (or ``pytest -p hil.cli.pytest_plugin``). It adds:
 
 * ``--hil FILE``: a device file whose ``[connections]`` name the real devices; without it the
-  tests run against the digital twin (``mocks.twin``, seed ``--hil-seed``, default 0);
+  tests run against the digital twin (``mocks.twin``, seed ``--hil-seed``, default 1 as every
+  ``--seed`` of the ``hil`` command);
 * ``--hil-timeout S``: the timeout of the test function itself (not of its fixtures: opening the
   devices has the drivers' own timeouts) for every test marked ``needs`` (default 300 s; a test's
   own ``@pytest.mark.timeout`` wins), through pytest-timeout when it is installed and a SIGALRM
@@ -31,6 +32,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pytest
+
+from hil.cli.common import SEED_DEFAULT
 
 __all__ = ["HilSession", "DEVICE_NAMES", "open_session", "hil_session", "hil_devices", "hil_check"]
 
@@ -78,7 +81,7 @@ def _normalise(need: str) -> str:
     return n
 
 
-def open_session(device_file=None, seed: int = 0) -> HilSession:
+def open_session(device_file=None, seed: int = SEED_DEFAULT) -> HilSession:
     """Devices for the hardware tests: real ones from ``device_file``'s connections, else the twin.
     A ``device_file`` without ``[connections]`` is a usage error (nothing real to test)."""
     from hil.check.limits import load_limits
@@ -92,8 +95,7 @@ def open_session(device_file=None, seed: int = 0) -> HilSession:
     else:
         device = load_device(device_file)
         if not device.tables.get("connections"):
-            raise pytest.UsageError(f"--hil {device_file}: the device file has no [connections] table; "
-                                    "without --hil the tests run on the digital twin")
+            raise pytest.UsageError(_no_connections(device_file))
         devices, twin = open_devices(device, mock=False)
     return HilSession(devices, device, twin, load_limits(device), CheckOptions(),
                       None if device_file is None else str(device_file))
@@ -104,7 +106,8 @@ def pytest_addoption(parser):
     group = parser.getgroup("hil", "hardware-in-the-loop tests")
     group.addoption("--hil", action="store", default=None, metavar="FILE",
                     help="device file with [connections] of the real devices (default: the digital twin)")
-    group.addoption("--hil-seed", action="store", type=int, default=0, help="seed of the twin (default 0)")
+    group.addoption("--hil-seed", action="store", type=int, default=SEED_DEFAULT,
+                    help=f"seed of the twin (default {SEED_DEFAULT})")
     group.addoption("--hil-timeout", action="store", type=float, default=DEFAULT_TIMEOUT_S, metavar="S",
                     help=f"timeout of each test marked 'needs' (default {DEFAULT_TIMEOUT_S:g} s)")
 
@@ -113,8 +116,41 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "needs(*devices): devices the test uses (cameras, inclinometer, met, "
                                        "turntable); skipped when one is not configured; gets --hil-timeout")
     path = config.getoption("--hil", default=None)
-    if path is not None and not Path(path).is_file():
+    if path is not None:
+        check_device_file(path)
+
+
+def check_device_file(path) -> None:
+    """One :class:`pytest.UsageError` naming the file and what is wrong when ``--hil FILE`` cannot
+    be used: no such file, a device file that does not read (its field), no ``[connections]``,
+    or a connection its driver refuses (unknown driver or key, no port). Runs at configure time,
+    before any test, so a bad file is one message and not an error per test. The devices are
+    built, not connected: a port that does not answer is the tests' finding. Drivers that a
+    ``conftest.py`` registers must be registered by the rootdir's conftest (loaded before this)."""
+    from hil.errors import HilError
+
+    if not Path(path).is_file():
         raise pytest.UsageError(f"--hil {path}: no such device file")
+    from drivers.connections import open_device_set
+    from hil.cli.common import register_drivers
+    from hil.device import load_device
+
+    try:
+        device = load_device(path)
+    except HilError as exc:
+        raise pytest.UsageError(f"--hil {path}: not a usable device file: {exc}") from None
+    if not device.tables.get("connections"):
+        raise pytest.UsageError(_no_connections(path))
+    register_drivers()
+    try:
+        open_device_set(device)  # built, not connected (nothing to close)
+    except HilError as exc:
+        raise pytest.UsageError(f"--hil {path}: {exc}") from None
+
+
+def _no_connections(path) -> str:
+    return (f"--hil {path}: the device file has no [connections] table, so there is no real device to test; "
+            "add one (docs/formats.md) or run without --hil for the digital twin")
 
 
 def _timeout_of(item) -> float | None:
@@ -161,7 +197,7 @@ def pytest_runtest_call(item):
 def hil_session(request):
     """The devices of the hardware tests (the twin unless ``--hil FILE``), opened once."""
     sess = open_session(request.config.getoption("--hil", default=None),
-                        int(request.config.getoption("--hil-seed", default=0)))
+                        int(request.config.getoption("--hil-seed", default=SEED_DEFAULT)))
     yield sess
     sess.devices.close()
 
