@@ -65,6 +65,7 @@ from hil import frames as fr
 # build_index / load_index / StarIndex are re-exported: callers import them from here
 from hil.starindex import ABERRATION_SLOPE, StarIndex, StarIndexError, build_index, load_index  # noqa: F401
 from hil.units import ARCSEC, DEG
+from hil.wahba import attitude_information, attitude_sigma, svd_rotation, triad_pair
 
 #: Per-axis 1-sigma centroid error of a star of the nominal head: 0.05 px (the paper's 0.051 px
 #: at SNR 10) at 15.83"/px (4.65 um / 60.58 mm).
@@ -283,47 +284,6 @@ def gate_sigma(calibration_rad: float = CALIBRATION_SIGMA, centroid_rad: float =
     return max(DEFAULT_SIGMA, math.hypot(centroid_rad, math.sqrt(2.0) * calibration_rad))
 
 
-def kabsch(b: np.ndarray, r: np.ndarray, w: Optional[np.ndarray] = None) -> np.ndarray:
-    """Least-squares rotation R with ``b_k ~ R r_k`` (weights w, default equal; SVD, paper eq. 10)."""
-    h = b.T @ r if w is None else (b * w[:, None]).T @ r
-    u, _, vt = np.linalg.svd(h)
-    d = np.sign(np.linalg.det(u @ vt)) or 1.0
-    return u @ np.diag([1.0, 1.0, d]) @ vt
-
-
-def triad_batch(a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
-    """Rotations (H,3,3) mapping reference pairs (ra_h, rb_h) onto the observed pair (a, b).
-
-    Symmetric TRIAD: the triads (unit(a+b), unit(a-b), their cross product) are matched, which
-    weights both stars equally (the least-squares solution for two equal-weight vectors).
-    """
-    mo, no = a + b, a - b
-    mo, no = mo / fr.norm(mo), no / fr.norm(no)
-    m_obs = np.column_stack([mo, no, np.cross(mo, no)])
-    mr, nr = ra + rb, ra - rb
-    mr = mr / fr.norm(mr)[:, None]
-    nr = nr / fr.norm(nr)[:, None]
-    m_ref = np.stack([mr, nr, np.cross(mr, nr)], axis=2)
-    return np.einsum("ik,hjk->hij", m_obs, m_ref)
-
-
-def attitude_information(b: np.ndarray, sigma: float) -> np.ndarray:
-    """Information (rad^-2, level frame) of the attitude error vector from matched directions b
-    (n,3) of per-axis error sigma: ``sum (I - b b^T) / sigma^2`` (QUEST measurement model)."""
-    return (b.shape[0] * np.eye(3) - b.T @ b) / (sigma * sigma)
-
-
-def attitude_covariance(b: np.ndarray, sigma: float) -> np.ndarray:
-    """Covariance (rad^2) ``P = sigma^2 (sum (I - b b^T))^-1``; needs two non-parallel b."""
-    return np.linalg.inv(attitude_information(b, sigma))
-
-
-def attitude_sigma(b: np.ndarray, sigma: float) -> float:
-    """1-sigma (rad) of the worst-determined axis of the attitude fitted to directions b (n,3)."""
-    lam = np.linalg.eigvalsh(attitude_information(b, sigma))[0]
-    return float(1.0 / math.sqrt(lam)) if lam > 0 else float("inf")
-
-
 def _gates(obs: _Obs, p: np.ndarray, sigma: float, gate2: float, area_gate2: Optional[float] = None):
     """Per-star prediction covariance S (K,2,2), its inverse, the chance area (sr) and the radius
     bounding the gate (rad).
@@ -374,7 +334,7 @@ class _Sky:
             raise IdentifyError(str(exc)) from None
         ref = _unit_rows(ref, "ref_vectors")
         step = max(1, ref.shape[0] // 1000)
-        q = kabsch(ref[::step], index.vectors[::step])
+        q = svd_rotation(ref[::step], index.vectors[::step])
         d = index.vectors @ q.T - ref
         chord = math.sqrt(float(np.max(np.einsum("ij,ij->i", d, d))))
         slack = 2.0 * math.asin(min(1.0, 0.5 * chord))
@@ -520,10 +480,10 @@ def _grow(obs: _Obs, sky: _Sky, seed: dict, seed_q: dict, sigma: float, gate2: f
         r_m = sky.ref[[match[k] for k in ks]]
         info = attitude_information(obs.b[ks], sigma)
         if prior is None:
-            rot = kabsch(obs.b[ks], r_m)
+            rot = svd_rotation(obs.b[ks], r_m)
         else:
             w = np.concatenate([np.full(ks.size, 1.0 / sigma ** 2), np.full(3, 0.5 / prior[1] ** 2)])
-            rot = kabsch(np.vstack([obs.b[ks], np.eye(3)]), np.vstack([r_m, prior[0]]), w)
+            rot = svd_rotation(np.vstack([obs.b[ks], np.eye(3)]), np.vstack([r_m, prior[0]]), w)
             info = info + np.eye(3) / prior[1] ** 2
         _, sinv, area, rad = _gates(obs, np.linalg.inv(info), sigma, gate2, area_gate2)
         pos, d2 = _gated_candidates(obs, sky, rot[None], ks_all, sinv, float(rad.max()), gate2, mag_tol)
@@ -561,7 +521,7 @@ def _prune(obs: _Obs, sky: _Sky, match: dict, sigma: float, gate2: float):
     while len(match) >= 2:
         ks = np.array(sorted(match))
         r_m = sky.ref[[match[k] for k in ks]]
-        rot = kabsch(obs.b[ks], r_m)
+        rot = svd_rotation(obs.b[ks], r_m)
         t = np.einsum("ki,kim->km", obs.b[ks] - r_m @ rot.T, obs.E[ks])
         d2 = np.sum(t * t, axis=1) / sigma ** 2
         worst = int(np.argmax(d2))
@@ -684,7 +644,7 @@ def _screen(obs, sky, rot, a, b, ks, sigma, gate2, mag_tol):
     Returns (count (H,), pos (H,n), q (n,)): matches per hypothesis, matched positions, chance
     probability per star (density x gate area, density at the hypotheses' predictions).
     """
-    p2 = attitude_covariance(obs.b[[a, b]], sigma)
+    p2 = np.linalg.inv(attitude_information(obs.b[[a, b]], sigma))
     sub = _Obs(b=obs.b[ks], cam=obs.cam[ks], local=obs.local[ks], mag=obs.mag[ks], E=obs.E[ks], A=obs.A[ks],
                n_cameras=obs.n_cameras)
     _, sinv, area, rad = _gates(sub, p2, sigma, gate2)
@@ -760,7 +720,7 @@ def identify_lost_in_space(obs_by_camera, cam_boresights_level, cam_radius_rad, 
         n_hyp += len(hyp)
         if len(hyp) == 0:
             continue
-        rot = triad_batch(obs.b[a], obs.b[b], sky.ref[hyp[:, 0]], sky.ref[hyp[:, 1]])
+        rot = triad_pair(obs.b[a], obs.b[b], sky.ref[hyp[:, 0]], sky.ref[hyp[:, 1]])
         # triangles in the pair's camera first; the other cameras only when they did not settle it
         for same_camera in (True, False):
             ks = _verify_stars(obs, rank, a, b, same_camera, 4 if same_camera else 6)

@@ -37,11 +37,11 @@ from hil.dov import ConstantDeflection, astronomic_to_geodetic
 from hil.errors import InputError
 from hil.iers import EarthOrientation, IERSRangeWarning
 from hil.identify import (CALIBRATION_SIGMA, Identification, gate_sigma, identify_lost_in_space, identify_tracking,
-                          kabsch, load_index)
+                          load_index)
 from hil.refraction import Met, apply_refraction, remove_refraction
 from hil.timescale import as_utc_jd
 from hil.units import ARCSEC
-from hil.wahba import attitude_covariance
+from hil.wahba import attitude_covariance, svd_rotation
 
 _NO_STARS = extract_centroids(np.zeros((64, 64), np.uint16))  # a camera without a frame: a blank
 #: A chi with 3 degrees of freedom exceeds this with probability 1e-5 (scipy.stats.chi.isf(1e-5, 3)).
@@ -456,7 +456,7 @@ class Solver:
         here), then reject residuals above ``outlier_sigma``."""
         keep = keep.copy()
         w = 1.0 / sig ** 2
-        r_mat = kabsch(b[keep], ref[keep], w[keep])
+        r_mat = svd_rotation(b[keep], ref[keep], w[keep])
         for _ in range(5):
             res = fr.angle_between(b, ref @ r_mat.T)
             # a posteriori scale, robust: the residual angle of a star is Rayleigh distributed
@@ -470,7 +470,7 @@ class Solver:
             if np.array_equal(new_keep, keep):
                 break
             keep = new_keep
-            r_mat = kabsch(b[keep], ref[keep], w[keep])
+            r_mat = svd_rotation(b[keep], ref[keep], w[keep])
         return r_mat, keep, scale
 
     def _angle_covariance(self, r_mat, b, sig, res, cams) -> np.ndarray:

@@ -62,8 +62,12 @@ References
 
 from __future__ import annotations
 
+import math
+from typing import Optional
+
 import numpy as np
 
+from hil import frames as fr
 from hil.errors import InputError
 
 __all__ = [
@@ -76,6 +80,10 @@ __all__ = [
     "solve_quest_batch",
     "refine",
     "attitude_covariance",
+    "svd_rotation",
+    "triad_pair",
+    "attitude_information",
+    "attitude_sigma",
     "wahba_loss",
     "quat_to_matrix",
     "matrix_to_quat",
@@ -808,3 +816,49 @@ def attitude_covariance(obs, weights, sigmas) -> np.ndarray:
     mid = np.einsum("...n,...nij->...ij", w * w * sig2, proj)
     p = h_inv @ mid @ h_inv
     return 0.5 * (p + np.swapaxes(p, -1, -2))
+
+
+# ---------------------------------------------------------------------------------------------
+# Unchecked kernels for inner loops (star identification, the solver)
+# ---------------------------------------------------------------------------------------------
+# These take unit vectors as they are and check nothing: they are the identification's and the
+# solver's hot path, where the inputs are already unit rows. Use the solvers above for input from
+# outside.
+
+def svd_rotation(b: np.ndarray, r: np.ndarray, w: Optional[np.ndarray] = None) -> np.ndarray:
+    """Least-squares rotation R with ``b_k ~ R r_k`` (weights w, default equal; SVD, paper eq. 10).
+
+    No checks and no normalisation (for inner loops); :func:`solve_svd` is the checked solver."""
+    h = b.T @ r if w is None else (b * w[:, None]).T @ r
+    u, _, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def triad_pair(a: np.ndarray, b: np.ndarray, ra: np.ndarray, rb: np.ndarray) -> np.ndarray:
+    """Rotations (H,3,3) mapping reference pairs (ra_h, rb_h) onto the observed pair (a, b).
+
+    Symmetric TRIAD: the triads (unit(a+b), unit(a-b), their cross product) are matched, which
+    weights both stars equally (the least-squares solution for two equal-weight vectors).
+    """
+    mo, no = a + b, a - b
+    mo, no = mo / fr.norm(mo), no / fr.norm(no)
+    m_obs = np.column_stack([mo, no, np.cross(mo, no)])
+    mr, nr = ra + rb, ra - rb
+    mr = mr / fr.norm(mr)[:, None]
+    nr = nr / fr.norm(nr)[:, None]
+    m_ref = np.stack([mr, nr, np.cross(mr, nr)], axis=2)
+    return np.einsum("ik,hjk->hij", m_obs, m_ref)
+
+
+def attitude_information(b: np.ndarray, sigma: float) -> np.ndarray:
+    """Information (rad^-2, level frame) of the attitude error vector from matched unit directions
+    b (n,3) of equal per-axis error sigma: ``sum (I - b b^T) / sigma^2`` (QUEST measurement model;
+    the inverse of :func:`attitude_covariance` for equal sigmas and weights)."""
+    return (b.shape[0] * np.eye(3) - b.T @ b) / (sigma * sigma)
+
+
+def attitude_sigma(b: np.ndarray, sigma: float) -> float:
+    """1-sigma (rad) of the worst-determined axis of the attitude fitted to directions b (n,3)."""
+    lam = np.linalg.eigvalsh(attitude_information(b, sigma))[0]
+    return float(1.0 / math.sqrt(lam)) if lam > 0 else float("inf")

@@ -132,7 +132,7 @@ def test_pointing_covariance_is_that_of_the_fit_under_camera_pointing_errors():
     estimate's relative error is sqrt(2 / 4000) = 2.2 %), i.e. within 9 %. With one camera alone
     the fit takes on that camera's pointing error whole."""
     from hil.frames import small_rotation, unit
-    from hil.identify import kabsch
+    from hil.wahba import svd_rotation
     from hil.wahba import rotation_error
 
     dev = nominal_device()
@@ -156,7 +156,7 @@ def test_pointing_covariance_is_that_of_the_fit_under_camera_pointing_errors():
                 e1 = unit(np.cross(n, [0.0, 0.0, 1.0]))
                 turn[c] = small_rotation(s[c] * (rng.normal() * e1 + rng.normal() * np.cross(n, e1)))
             seen = np.array([turn[c] @ v for c, v in zip(cams[sel], b[sel])])
-            errs.append(rotation_error(kabsch(seen, b[sel], w[sel]), np.eye(3)))
+            errs.append(rotation_error(svd_rotation(seen, b[sel], w[sel]), np.eye(3)))
         mc = np.cov(np.array(errs).T)
         # compare in the principal axes of the Monte Carlo covariance (one may be ~0: roll of one camera)
         lam, vec = np.linalg.eigh(mc)

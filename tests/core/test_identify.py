@@ -33,8 +33,8 @@ from hil import frames as fr
 from hil.catalog import load_catalog
 from hil.device import nominal_device
 from hil import starindex
-from hil.identify import (ARCSEC, DEG, IdentifyError, identify_lost_in_space, identify_tracking, kabsch,
-                          triad_batch)
+from hil.identify import ARCSEC, DEG, IdentifyError, identify_lost_in_space, identify_tracking
+from hil.wahba import svd_rotation, triad_pair
 from hil.starindex import StarIndexError, build_index, index_path, load_index, read_index
 
 MAG_OBS = 7.0          # limiting magnitude of the observed stars (the issue's)
@@ -356,16 +356,16 @@ def test_index_rejects_bad_arguments():
 
 
 # ============================================================================== geometry
-def test_triad_and_kabsch_recover_exact_rotations():
+def test_triad_and_svd_rotation_recover_exact_rotations():
     """Noise-free: both give the rotation to float64 rounding (1e-12 rad)."""
     rng = np.random.default_rng(4)
     r = random_rotation(rng)
     ref = rng.normal(size=(40, 3))
     ref /= np.linalg.norm(ref, axis=1, keepdims=True)
     obs = ref @ r.T
-    rot = triad_batch(obs[0], obs[1], ref[0:20:2], ref[1:20:2])
+    rot = triad_pair(obs[0], obs[1], ref[0:20:2], ref[1:20:2])
     assert fr.rotation_angle(rot[0], r) < 1e-12
-    assert fr.rotation_angle(kabsch(obs, ref), r) < 1e-12
+    assert fr.rotation_angle(svd_rotation(obs, ref), r) < 1e-12
 
 
 # ============================================================================== lost in space
