@@ -55,6 +55,7 @@ from scipy.sparse import coo_matrix
 from scipy.spatial.transform import Rotation
 
 from hil.camera import Camera
+from hil.camera import project as camera_project
 from hil.frames import body_to_camera
 from hil.units import ARCSEC
 
@@ -410,20 +411,14 @@ def _wrap_deg(a: float) -> float:
 def project(intr: np.ndarray, mounts: np.ndarray, attitudes: np.ndarray, obs: StarObs,
             k3: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Pixel (u, v) of every star for intrinsics (C,7), mounts (C,3,3) and attitudes (S,3,3)
-    (eqs. 2-3; distortion of docs/conventions.md with k3 = 0 unless given per camera)."""
+    (eqs. 2-3; the model of :func:`hil.camera.project`, with k3 = 0 unless given per camera)."""
     cam = np.asarray(obs.camera)
     r = mounts[cam] @ attitudes[np.asarray(obs.sample)]
     v_op = np.einsum("kij,kj->ki", r, obs.enu)
-    z = v_op[:, 2]
-    x = v_op[:, 0] / z
-    y = v_op[:, 1] / z
     p = intr[cam]
-    r2 = x * x + y * y
-    k3v = 0.0 if k3 is None else np.asarray(k3)[cam]
-    radial = 1.0 + r2 * (p[:, 3] + r2 * (p[:, 4] + r2 * k3v))
-    xd = x * radial + 2.0 * p[:, 5] * x * y + p[:, 6] * (r2 + 2.0 * x * x)
-    yd = y * radial + p[:, 5] * (r2 + 2.0 * y * y) + 2.0 * p[:, 6] * x * y
-    return p[:, 0] * xd + p[:, 1], p[:, 0] * yd + p[:, 2]
+    k3v = np.zeros(cam.shape) if k3 is None else np.asarray(k3, dtype=float)[cam]
+    u, v, _ = camera_project(v_op, p[:, 0], p[:, 1:3], np.column_stack([p[:, 3:7], k3v]))
+    return u, v
 
 
 # ------------------------------------------------------------------- field geometry helpers

@@ -12,6 +12,11 @@ pixel. The mount (eq. 3) is ``R_B^op = R_zyz(A_i, 90 deg - E_i, -90 deg - FixAng
 
 Un-projection inverts the distortion with Newton's method on the 2x2 Jacobian (vectorised), which
 converges to 1e-12 px in a few steps for the distortions a star camera has.
+
+The model is implemented once, by the module-level functions :func:`distort`, :func:`undistort`,
+:func:`project` and :func:`unproject`, which broadcast over leading axes: per-row intrinsics (the
+Monte Carlo's trials, the calibration's cameras) are arrays ``f_px (...)``, ``pp (..., 2)`` and
+``dist (..., 5)`` (OpenCV order k1, k2, p1, p2, k3). :class:`Camera`'s methods call them.
 """
 
 from __future__ import annotations
@@ -22,6 +27,98 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from hil.frames import body_to_camera
+
+
+# ================================================================================ the model
+def _terms(dist):
+    """The five distortion terms k1, k2, p1, p2, k3 of ``dist`` (a 5-tuple of floats, kept as
+    floats, or an array (..., 5), split along its last axis)."""
+    if isinstance(dist, tuple):
+        return dist
+    d = np.asarray(dist, dtype=float)
+    return tuple(d[..., i] for i in range(5))
+
+
+def _pair(pp):
+    """The principal point's (c_u, c_v) of ``pp`` (a pair of floats or an array (..., 2))."""
+    if isinstance(pp, tuple):
+        return pp
+    p = np.asarray(pp, dtype=float)
+    return p[..., 0], p[..., 1]
+
+
+def _no_distortion(dist) -> bool:
+    """True for ``None`` or all five terms zero."""
+    return dist is None or not np.any(dist)
+
+
+def distort(x, y, dist) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised undistorted (x, y) -> distorted (x_d, y_d) (Brown-Conrady).
+
+    ``dist``: OpenCV k1, k2, p1, p2, k3, a 5-tuple or an array (..., 5) broadcasting with x, y.
+    """
+    k1, k2, p1, p2, k3 = _terms(dist)
+    r2 = x * x + y * y
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
+    yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
+    return xd, yd
+
+
+def undistort(xd, yd, dist, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`distort` by Newton iterations on the 2x2 Jacobian (vectorised; stops when
+    every step is below 1e-15). ``dist`` as in :func:`distort`, or None for none."""
+    xd = np.asarray(xd, dtype=float)
+    yd = np.asarray(yd, dtype=float)
+    if _no_distortion(dist):
+        return xd.copy(), yd.copy()
+    k1, k2, p1, p2, k3 = _terms(dist)
+    x, y = xd.copy(), yd.copy()
+    for _ in range(iterations):
+        r2 = x * x + y * y
+        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
+        fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
+        fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
+        jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
+        jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        jyx = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
+        jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
+        det = jxx * jyy - jxy * jyx
+        dx = (jyy * fx - jxy * fy) / det
+        dy = (jxx * fy - jyx * fx) / det
+        x = x - dx
+        y = y - dy
+        if np.all(np.abs(dx) + np.abs(dy) < 1e-15):
+            break
+    return x, y
+
+
+def project(v_op, f_px, pp, dist=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rays in the optical frame (..., 3) -> pixel (u, v) (...) and a mask of rays in front
+    (z_op > 1e-9; the others are projected as if z_op were 1).
+
+    ``f_px`` (...) pixels, ``pp`` (..., 2) the principal point, ``dist`` (..., 5) or None (no
+    distortion: the polynomial is skipped, which gives the same pixels up to the sign of zero).
+    """
+    v_op = np.asarray(v_op, dtype=float)
+    z = v_op[..., 2]
+    front = z > 1e-9
+    zs = np.where(front, z, 1.0)
+    x, y = v_op[..., 0] / zs, v_op[..., 1] / zs
+    if dist is not None:
+        x, y = distort(x, y, dist)
+    cu, cv = _pair(pp)
+    return f_px * x + cu, f_px * y + cv, front
+
+
+def unproject(u, v, f_px, pp, dist=None, iterations: int = 8) -> np.ndarray:
+    """Pixel (u, v) (...) -> unit rays in the optical frame (..., 3) (paper eq. 2); arguments as
+    in :func:`project`."""
+    cu, cv = _pair(pp)
+    x, y = undistort((np.asarray(u, float) - cu) / f_px, (np.asarray(v, float) - cv) / f_px, dist, iterations)
+    ray = np.stack([x, y, np.ones_like(x)], axis=-1)
+    return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
 
 @dataclass(frozen=True)
@@ -89,57 +186,21 @@ class Camera:
 
     # --- projection ---------------------------------------------------------------------
     def distort(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Normalised undistorted (x, y) -> distorted (x_d, y_d) (Brown-Conrady)."""
-        k1, k2, p1, p2, k3 = self.distortion
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        return xd, yd
+        """Normalised undistorted (x, y) -> distorted (x_d, y_d) (Brown-Conrady, :func:`distort`)."""
+        return distort(x, y, self.distortion)
 
     def undistort(self, xd: np.ndarray, yd: np.ndarray, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
-        """Invert :meth:`distort` by Newton iterations (vectorised)."""
-        k1, k2, p1, p2, k3 = self.distortion
-        xd = np.asarray(xd, dtype=float)
-        yd = np.asarray(yd, dtype=float)
-        if not any(self.distortion):
-            return xd.copy(), yd.copy()
-        x, y = xd.copy(), yd.copy()
-        for _ in range(iterations):
-            r2 = x * x + y * y
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dradial = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r2
-            fx = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x) - xd
-            fy = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y - yd
-            jxx = radial + 2.0 * x * x * dradial + 2.0 * p1 * y + 6.0 * p2 * x
-            jxy = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-            jyx = 2.0 * x * y * dradial + 2.0 * p1 * x + 2.0 * p2 * y
-            jyy = radial + 2.0 * y * y * dradial + 6.0 * p1 * y + 2.0 * p2 * x
-            det = jxx * jyy - jxy * jyx
-            dx = (jyy * fx - jxy * fy) / det
-            dy = (jxx * fy - jyx * fx) / det
-            x = x - dx
-            y = y - dy
-            if np.all(np.abs(dx) + np.abs(dy) < 1e-15):
-                break
-        return x, y
+        """Invert :meth:`distort` by Newton iterations (vectorised, :func:`undistort`)."""
+        return undistort(xd, yd, self.distortion, iterations)
 
     def project_optical(self, v_op: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rays in the optical frame (N,3) -> pixel (u, v) and a mask of rays in front (z > 0)."""
-        v_op = np.atleast_2d(np.asarray(v_op, dtype=float))
-        z = v_op[:, 2]
-        front = z > 1e-9
-        zs = np.where(front, z, 1.0)
-        xd, yd = self.distort(v_op[:, 0] / zs, v_op[:, 1] / zs)
-        cu, cv = self.principal_point_px
-        return self.f_px * xd + cu, self.f_px * yd + cv, front
+        return project(np.atleast_2d(np.asarray(v_op, dtype=float)), self.f_px, self.principal_point_px,
+                       self.distortion)
 
     def unproject_optical(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Pixel (u, v) -> unit rays in the optical frame (N,3) (paper eq. 2)."""
-        cu, cv = self.principal_point_px
-        x, y = self.undistort((np.asarray(u, float) - cu) / self.f_px, (np.asarray(v, float) - cv) / self.f_px)
-        ray = np.stack([x, y, np.ones_like(x)], axis=-1)
-        return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
+        return unproject(u, v, self.f_px, self.principal_point_px, self.distortion)
 
     def project_body(self, v_body: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Unit vectors in the body frame (N,3) -> (u, v, in_front)."""

@@ -100,6 +100,8 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from scipy.stats import binom
 
+from hil.camera import project as camera_project
+from hil.camera import unproject
 from hil.catalog import HIP_EPOCH_JD, StarCatalog, cache_dir, cache_lock, load_catalog, save_npz_atomic
 from hil.errors import InputError
 from hil.timescale import parse_utc, utc_to_tt
@@ -175,21 +177,18 @@ def _chord(angle_rad: float) -> float:
     return 2.0 * math.sin(0.5 * angle_rad)
 
 
+def _centre(width: int, height: int) -> tuple[float, float]:
+    """The principal point the plate solver assumes: the image centre ``((W-1)/2, (H-1)/2)``."""
+    return 0.5 * (width - 1), 0.5 * (height - 1)
+
+
 def pixel_rays(u, v, f_px: float, width: int, height: int, k1: float = 0.0) -> np.ndarray:
     """Unit rays (N, 3) in the optical frame of pixels ``(u, v)``.
 
-    Pinhole with the principal point at the image centre ``((W-1)/2, (H-1)/2)`` and radial term
-    ``k1`` (docs/conventions.md): the distortion ``x_d = x (1 + k1 r^2)`` is inverted by fixed-point
-    iteration (converges to < 1e-12 for |k1 r^2| < 0.1).
+    The camera model of :mod:`hil.camera` (:func:`hil.camera.unproject`) with the principal point
+    at the image centre ``((W-1)/2, (H-1)/2)`` and only the radial term ``k1``.
     """
-    xd = (np.asarray(u, float) - 0.5 * (width - 1)) / f_px
-    yd = (np.asarray(v, float) - 0.5 * (height - 1)) / f_px
-    x, y = xd, yd
-    if k1 != 0.0:
-        for _ in range(30):
-            s = 1.0 + k1 * (x * x + y * y)
-            x, y = xd / s, yd / s
-    return _unit(np.stack([x, y, np.ones_like(x)], axis=-1))
+    return unproject(u, v, f_px, _centre(width, height), (float(k1), 0.0, 0.0, 0.0, 0.0))
 
 
 def project(rotation: np.ndarray, vectors: np.ndarray, f_px: float, width: int, height: int,
@@ -197,14 +196,12 @@ def project(rotation: np.ndarray, vectors: np.ndarray, f_px: float, width: int, 
     """Pixels ``(u, v)`` of ICRS unit vectors (N, 3) through attitude ``rotation`` (ICRS -> optical).
 
     Returns u, v and a mask of the vectors in front of the camera (z_op > 0); the pixels of the
-    others are NaN. Model of docs/conventions.md with only k1 (paper eq. 2).
+    others are NaN. The model of :func:`hil.camera.project` with the principal point at the image
+    centre and only k1 (paper eq. 2).
     """
-    p = vectors @ np.asarray(rotation).T
-    front = p[:, 2] > 1e-9
-    z = np.where(front, p[:, 2], np.nan)
-    x, y = p[:, 0] / z, p[:, 1] / z
-    s = 1.0 + k1 * (x * x + y * y)
-    return f_px * x * s + 0.5 * (width - 1), f_px * y * s + 0.5 * (height - 1), front
+    u, v, front = camera_project(vectors @ np.asarray(rotation).T, f_px, _centre(width, height),
+                                 (float(k1), 0.0, 0.0, 0.0, 0.0))
+    return np.where(front, u, np.nan), np.where(front, v, np.nan), front
 
 
 def edge_ratios(vectors: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -35,6 +35,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from hil.budget import Budget
+from hil.camera import project
 from hil.device import Device, nominal_device
 from hil.metrics import azimuth_error_arcsec, position_error_m
 from hil.montecarlo import atmosphere, geometry as geo
@@ -332,8 +333,8 @@ def observe(scn: Scenario, rngs: dict, n: int) -> Observation:
 
     tr = trial_of[fix]
     v_op = np.einsum("kij,kj->ki", dev["r_b_op"][tr, cam], v_obs)
-    u, v, front = geo.project_rows(v_op, dev["f_px"][tr, cam], dev["pp"][tr, cam, 0], dev["pp"][tr, cam, 1],
-                                   dev["dist"][tr, cam] if dev["distorted"] else None)
+    u, v, front = project(v_op, dev["f_px"][tr, cam], dev["pp"][tr, cam],
+                          dev["dist"][tr, cam] if dev["distorted"] else None)
     inside = np.zeros(u.shape, bool)
     for c, k in enumerate(cams):
         sel = cam == c

@@ -126,23 +126,3 @@ def lift(v: np.ndarray, delta: np.ndarray) -> np.ndarray:
     up = np.stack([-v[:, 2] * v[:, 0] / horiz, -v[:, 2] * v[:, 1] / horiz, horiz], -1)
     out = v * np.cos(delta)[:, None] + up * np.sin(delta)[:, None]
     return out / np.linalg.norm(out, axis=1, keepdims=True)
-
-
-def project_rows(v_op: np.ndarray, f_px: np.ndarray, cu: np.ndarray, cv: np.ndarray,
-                 dist: np.ndarray | None):
-    """Pinhole + Brown-Conrady projection (docs/conventions.md) with per-row intrinsics.
-
-    v_op (K,3) rays in the optical frame; f_px, cu, cv (K,) pixels; dist (K,5) OpenCV
-    k1, k2, p1, p2, k3 or None for none. Returns u, v (K,) pixels and the in-front mask.
-    """
-    z = v_op[:, 2]
-    front = z > 1e-9
-    zs = np.where(front, z, 1.0)
-    x, y = v_op[:, 0] / zs, v_op[:, 1] / zs
-    if dist is not None:
-        k1, k2, p1, p2, k3 = (dist[:, i] for i in range(5))
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        x, y = (x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x),
-                y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y)
-    return f_px * x + cu, f_px * y + cv, front

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from hil.camera import Camera
+from hil.camera import Camera, project, unproject
 from hil.device import nominal_device
 
 RNG = np.random.default_rng(3)
@@ -59,3 +59,35 @@ def test_body_round_trip_with_mount():
     v = RNG.uniform(0, 767, 200)
     u2, v2, front = cam.project_body(cam.unproject_body(u, v))
     assert front.all() and np.abs(u2 - u).max() < 1e-9 and np.abs(v2 - v).max() < 1e-9
+
+
+def test_model_functions_broadcast_per_row_intrinsics():
+    """hil.camera.project/unproject with per-row intrinsics (the Monte Carlo's trials, the
+    calibration's cameras) give each row exactly what its own Camera gives."""
+    base = nominal_device().cameras[1]
+    n = 40
+    focal_mm = base.focal_length_mm * (1.0 + RNG.uniform(-1e-3, 1e-3, n))
+    pp = np.asarray(base.principal_point_px) + RNG.uniform(-2.0, 2.0, (n, 2))
+    dist = np.column_stack([RNG.uniform(-0.1, 0.1, n), RNG.uniform(-0.02, 0.02, n), RNG.uniform(-1e-4, 1e-4, n),
+                            RNG.uniform(-1e-4, 1e-4, n), RNG.uniform(-0.01, 0.01, n)])
+    cams = [base.with_(focal_length_mm=float(focal_mm[i]), principal_point_px=(float(pp[i, 0]), float(pp[i, 1])),
+                       distortion=tuple(float(d) for d in dist[i])) for i in range(n)]
+    f_px = np.array([cam.f_px for cam in cams])
+    v_op = _rays_in_field(base, n)
+    u, v, front = project(v_op, f_px, pp, dist)
+    for i, cam in enumerate(cams):
+        ui, vi, fi = cam.project_optical(v_op[i])
+        assert ui[0] == u[i] and vi[0] == v[i] and fi[0] == front[i]
+        assert np.array_equal(cam.unproject_optical(ui, vi)[0], unproject(u[i], v[i], f_px[i], pp[i], dist[i]))
+    # leading axes broadcast: (2, n/2, 3) rays give (2, n/2) pixels, the same numbers
+    u2, v2, f2 = project(v_op.reshape(2, n // 2, 3), f_px.reshape(2, -1), pp.reshape(2, -1, 2),
+                         dist.reshape(2, -1, 5))
+    assert np.array_equal(u2.ravel(), u) and np.array_equal(v2.ravel(), v) and np.array_equal(f2.ravel(), front)
+    ray = unproject(u2, v2, f_px.reshape(2, -1), pp.reshape(2, -1, 2), dist.reshape(2, -1, 5))
+    assert ray.shape == (2, n // 2, 3)
+    # the round trip: Newton's inversion recovers the rays to 1e-12 rad (8 iterations, 1e-15 stop)
+    assert np.max(np.linalg.norm(ray.reshape(-1, 3) - v_op, axis=1)) < 1e-12
+    # no distortion: the polynomial is skipped, the same pixels as five zero terms
+    u0, v0, _ = project(v_op, f_px, pp)
+    uz, vz, _ = project(v_op, f_px, pp, np.zeros((n, 5)))
+    assert np.array_equal(u0, uz) and np.array_equal(v0, vz)

@@ -75,16 +75,6 @@ def test_vectorised_frames_match_the_scalar_ones():
     assert np.allclose(w[2], erfa.pom00(xp[2], yp[2], 1e-11), atol=1e-18)
 
 
-def test_per_row_projection_matches_the_camera_model():
-    cam = nominal_device().cameras[1].with_(distortion=(-0.08, 0.02, 1e-4, -2e-4, 0.0))
-    v = frames.unit(np.column_stack([RNG.uniform(-0.04, 0.04, 50), RNG.uniform(-0.03, 0.03, 50), np.ones(50)]))
-    u0, v0, f0 = cam.project_optical(v)
-    k = np.ones(50)
-    u1, v1, f1 = geo.project_rows(v, cam.f_px * k, cam.principal_point_px[0] * k, cam.principal_point_px[1] * k,
-                                  np.tile(cam.distortion, (50, 1)))
-    assert np.allclose(u0, u1, atol=1e-9) and np.allclose(v0, v1, atol=1e-9) and np.array_equal(f0, f1)
-
-
 @pytest.mark.parametrize("model", ["refco", "bennett"])
 def test_per_row_refraction_matches_hil_refraction(model):
     h = np.radians(np.linspace(20, 80, 13))
