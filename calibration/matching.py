@@ -17,12 +17,12 @@ from scipy.spatial import cKDTree
 from calibration.model import StarObs
 from calibration.options import FitOptions, ProgressFn
 from calibration.session_data import SessionData
-from calibration.sky import INDEX_MAG, SkyModel, star_obs
+from calibration.sky import SkyModel, star_obs
 from hil import frames as fr
 from hil.camera import Camera
-from hil.device import Device
 from hil.identify import identify_lost_in_space, load_index
 from hil.refraction import remove_refraction
+from hil.starindex import index_max_sep_rad
 from hil.units import ARCSEC, DEG
 
 
@@ -31,7 +31,7 @@ def identify_samples(data: SessionData, sky: SkyModel, cams: list[Camera], optio
     """Lost-in-space identification of every sample with the cameras ``cams`` (docs/calibration-method.md,
     step 3). Returns (stars, {sample index: R_ENU^B start attitude}, {sample index:
     reason} of the samples not identified)."""
-    index = load_index(sky.index_catalog, INDEX_MAG, _max_sep(data.device))
+    index = load_index(sky.index_catalog, sky.index_mag, index_max_sep_rad(data.device.cameras))
     radius = np.array([c.half_diagonal_rad for c in cams])
     bias = np.radians(np.array(data.device.inclinometer_bias_deg))
     parts, att, failed = [], {}, {}
@@ -76,11 +76,6 @@ def away_from_edges(obs: StarObs, cams, margin_px: float) -> StarObs:
         sel = obs.camera == i
         keep[sel] = cam.in_image(obs.u[sel], obs.v[sel], margin=margin_px)
     return obs.subset(keep)
-
-
-def _max_sep(device: Device) -> float:
-    """Largest pair separation of the index: the field diagonal + 2 % (as hil.solve.Solver)."""
-    return max(c.half_diagonal_rad for c in device.cameras) * 2.0 * 1.02
 
 
 def match_by_prediction(data: SessionData, sky: SkyModel, cams: list[Camera], attitudes: dict,

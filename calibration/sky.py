@@ -19,10 +19,7 @@ from hil.apparent import ApparentSky
 from hil.catalog import load_catalog
 from hil.iers import EarthOrientation
 from hil.refraction import Met, apply_refraction
-from hil.solve import blended_stars
-
-#: Catalogue depth of the core's pair index (as :class:`hil.solve.SolverOptions`).
-INDEX_MAG = 7.5
+from hil.solve import SolverOptions, blended_stars
 
 
 class SkyModel:
@@ -32,8 +29,11 @@ class SkyModel:
 
     def __init__(self, data: SessionData, options: FitOptions, eop: EarthOrientation | None = None):
         full = load_catalog()
-        self.catalog = full.brighter_than(max(options.mag_limit, INDEX_MAG))
-        self.index_catalog = full.brighter_than(INDEX_MAG)
+        # the identification's catalogue depth and blend limits are the solver's (hil.solve)
+        core = SolverOptions()
+        self.index_mag = core.index_mag_limit
+        self.catalog = full.brighter_than(max(options.mag_limit, self.index_mag))
+        self.index_catalog = full.brighter_than(self.index_mag)
         n = len(self.index_catalog)
         if not np.array_equal(self.catalog.hip[:n], self.index_catalog.hip):
             raise CalibrationError("internal: the index catalogue is not a prefix of the deep catalogue")
@@ -41,7 +41,7 @@ class SkyModel:
         self.eop = eop if eop is not None else EarthOrientation.from_finals()
         c = self.catalog
         self.apparent = ApparentSky(c.ra, c.dec, c.pmra, c.pmdec, c.plx, self.eop)
-        self.blended = blended_stars(c, full, 60.0, 3.0)
+        self.blended = blended_stars(c, full, core.blend_radius_arcsec, core.blend_delta_mag)
         self.r_itrs_enu = fr.itrs_to_enu(data.lat, data.lon)
         self.site_rad = data.site_rad
         self.model = options.refraction_model

@@ -39,6 +39,7 @@ from hil.iers import EarthOrientation, IERSRangeWarning
 from hil.identify import (CALIBRATION_SIGMA, Identification, gate_sigma, identify_lost_in_space, identify_tracking,
                           load_index)
 from hil.refraction import Met, apply_refraction, remove_refraction
+from hil.starindex import index_max_sep_rad
 from hil.timescale import as_utc_jd
 from hil.units import ARCSEC
 from hil.wahba import attitude_covariance, svd_rotation
@@ -159,7 +160,8 @@ class Solver:
         self.dov = dov if dov is not None else ConstantDeflection()
         base = catalog if catalog is not None else load_catalog()
         self.catalog = base.brighter_than(self.options.index_mag_limit)
-        self.index = load_index(self.catalog, self.options.index_mag_limit, self._max_sep(), progress=progress)
+        self.index = load_index(self.catalog, self.options.index_mag_limit, index_max_sep_rad(self.device.cameras),
+                                progress=progress)
         self.sky = ApparentSky(self.catalog.ra, self.catalog.dec, self.catalog.pmra, self.catalog.pmdec,
                                self.catalog.plx, self.eop)
         self.blended = blended_stars(self.catalog, base, self.options.blend_radius_arcsec,
@@ -179,9 +181,6 @@ class Solver:
         if isinstance(rms, (int, float)) and math.isfinite(rms) and rms >= 0.0:
             return float(rms) / math.sqrt(2.0) * ARCSEC
         return self.options.calibration_sigma_arcsec * ARCSEC
-
-    def _max_sep(self) -> float:
-        return max(c.half_diagonal_rad for c in self.device.cameras) * 2.0 * 1.02
 
     # ------------------------------------------------------------------ per-sample solve
     def solve(self, frames: dict[str, np.ndarray], utc, tilt_deg, met: dict | Met | None, *,

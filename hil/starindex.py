@@ -189,6 +189,13 @@ def _report(progress: Optional[ProgressFn], stage: str, fraction: float) -> None
         progress(stage, fraction)
 
 
+def index_max_sep_rad(cameras) -> float:
+    """Largest pair separation (radians) an index for these cameras must store: the widest field
+    diagonal (each camera's ``half_diagonal_rad``, twice) + 2 %. Pairs from two cameras are
+    not in the index (their angle is the head's geometry), so one field diagonal is enough."""
+    return max(c.half_diagonal_rad for c in cameras) * 2.0 * 1.02
+
+
 def build_index(catalog: StarCatalog, mag_limit: float, max_sep_rad: float, *,
                 epoch_jyear: float = DEFAULT_EPOCH_JYEAR, progress: Optional[ProgressFn] = None) -> StarIndex:
     """Build the pair index of ``catalog`` stars with Hp <= ``mag_limit`` (no disk cache).
