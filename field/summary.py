@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.dov import astronomic_to_geodetic, geodetic_to_astronomic
+from hil.dov import astronomic_to_geodetic, azimuth_deflection_deg, geodetic_to_astronomic
 from hil.errors import WriteError
 from hil.metrics import azimuth_error_arcsec, mean_and_ms, position_error_m, signed_angle_deg
 from hil.session import FRAMES, Session, json_lines, resolve_inside, write_atomic, write_json_atomic
@@ -65,7 +65,7 @@ def reference_azimuth(reference: dict | None, site: dict | None) -> tuple[float,
     if not site:
         return az, az
     xi, eta = site.get("dov_arcsec") or (0.0, 0.0)
-    shift = eta / 3600.0 * math.tan(math.radians(float(site["lat_deg"])))
+    shift = azimuth_deflection_deg(float(site["lat_deg"]), eta)
     if reference.get("kind", "geodetic") == "astronomic":
         return az, (az - shift) % 360.0
     return (az + shift) % 360.0, az

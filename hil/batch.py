@@ -11,11 +11,11 @@ Truth (twin sessions) is never read here.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Iterator
 
 from hil.device import Device, load_device
+from hil.dov import geodetic_to_astronomic
 from hil.errors import InputError
 from hil.session import Sample, Session
 from hil.solve import Fix, Prior, Solver
@@ -29,8 +29,7 @@ def site_prior(session: Session, sample: Sample) -> Prior | None:
         return None
     az = float(ref["azimuth_deg"]) + float(sample.turntable_deg or 0.0)
     xi, eta = site.get("dov_arcsec") or (0.0, 0.0)
-    lat = float(site["lat_deg"]) + xi / 3600.0
-    lon = float(site["lon_deg"]) + eta / 3600.0 / math.cos(math.radians(float(site["lat_deg"])))
+    lat, lon, _ = geodetic_to_astronomic(float(site["lat_deg"]), float(site["lon_deg"]), 0.0, xi, eta, wrap=False)
     return Prior(lat, lon, az % 360.0, sigma_deg=0.5)
 
 

@@ -94,20 +94,46 @@ class GridDeflection:
         return interp(self.xi), interp(self.eta)
 
 
-def astronomic_to_geodetic(lat_deg: float, lon_deg: float, az_deg: float, xi_arcsec: float, eta_arcsec: float):
-    """Eqs. 11-12: astronomic (Phi, Lambda, A) -> geodetic (phi, lambda, A_geodetic), degrees."""
-    phi = lat_deg - xi_arcsec / 3600.0
+def _out(x):
+    """A Python float for a scalar result, else the array."""
+    return float(x) if np.ndim(x) == 0 else x
+
+
+def azimuth_deflection_deg(lat_deg, eta_arcsec):
+    """The azimuth term of eq. 12, ``A - A_geodetic = eta tan(phi)`` (degrees; latitude in
+    degrees, eta in arcsec)."""
+    return eta_arcsec / 3600.0 * np.tan(np.radians(lat_deg))
+
+
+def astronomic_to_geodetic(lat_deg, lon_deg, az_deg, xi_arcsec, eta_arcsec):
+    """Eqs. 11-12: astronomic (Phi, Lambda, A) -> geodetic (phi, lambda, A_geodetic), degrees;
+    longitude wrapped into [-180, 180), azimuth into [0, 360). Broadcasts over arrays (floats in,
+    floats out)."""
+    phi = np.asarray(lat_deg, dtype=float) - np.asarray(xi_arcsec, dtype=float) / 3600.0
     lam = lon_deg - eta_arcsec / 3600.0 / np.cos(np.radians(phi))
-    az = az_deg - eta_arcsec / 3600.0 * np.tan(np.radians(phi))
-    return float(phi), float((lam + 180.0) % 360.0 - 180.0), float(az % 360.0)
+    az = az_deg - azimuth_deflection_deg(phi, eta_arcsec)
+    return _out(phi), _out((lam + 180.0) % 360.0 - 180.0), _out(az % 360.0)
 
 
-def geodetic_to_astronomic(lat_deg: float, lon_deg: float, az_deg: float, xi_arcsec: float, eta_arcsec: float):
-    """Inverse of :func:`astronomic_to_geodetic` (degrees)."""
-    big_phi = lat_deg + xi_arcsec / 3600.0
-    big_lam = lon_deg + eta_arcsec / 3600.0 / np.cos(np.radians(lat_deg))
-    az = az_deg + eta_arcsec / 3600.0 * np.tan(np.radians(lat_deg))
-    return float(big_phi), float((big_lam + 180.0) % 360.0 - 180.0), float(az % 360.0)
+def geodetic_to_astronomic(lat_deg, lon_deg, az_deg, xi_arcsec, eta_arcsec, *, wrap: bool = True):
+    """Inverse of :func:`astronomic_to_geodetic` (degrees, broadcasting). ``wrap=False`` leaves
+    the longitude and azimuth unwrapped (for positions the caller keeps in its own range)."""
+    lat = np.asarray(lat_deg, dtype=float)
+    big_phi = lat + np.asarray(xi_arcsec, dtype=float) / 3600.0
+    big_lam = lon_deg + eta_arcsec / 3600.0 / np.cos(np.radians(lat))
+    az = az_deg + azimuth_deflection_deg(lat, eta_arcsec)
+    if wrap:
+        big_lam, az = (big_lam + 180.0) % 360.0 - 180.0, az % 360.0
+    return _out(big_phi), _out(big_lam), _out(az)
+
+
+def astronomic_to_geodetic_rad(lat, lon, az, xi_arcsec, eta_arcsec):
+    """Eqs. 11-12 on arrays in radians (deflection in arcsec), for the Monte Carlo: phi = Phi -
+    xi, lambda = Lambda - eta / cos(phi), A_geodetic = A - eta tan(phi); longitude wrapped into
+    [-pi, pi), azimuth into [0, 2 pi)."""
+    phi = lat - xi_arcsec * ARCSEC
+    lam = lon - eta_arcsec * ARCSEC / np.cos(phi)
+    return phi, np.mod(lam + np.pi, 2.0 * np.pi) - np.pi, np.mod(az - eta_arcsec * ARCSEC * np.tan(phi), 2.0 * np.pi)
 
 
 def load_deflection(spec) -> ConstantDeflection | GridDeflection:

@@ -57,6 +57,7 @@ from datetime import datetime, timedelta
 import numpy as np
 
 from drivers.base import Clock
+from hil.dov import geodetic_to_astronomic
 from hil.frames import body_to_level, itrs_to_enu, rot_z, small_rotation
 from hil.iers import EOP, EarthOrientation
 from hil.timescale import as_utc, utc_iso
@@ -87,13 +88,13 @@ class Site:
 
     @property
     def astronomic_lat_deg(self) -> float:
-        """Phi = phi + xi (deg)."""
-        return self.lat_deg + self.xi_arcsec / 3600.0
+        """Phi = phi + xi (deg, eq. 11, :func:`hil.dov.geodetic_to_astronomic`)."""
+        return geodetic_to_astronomic(self.lat_deg, self.lon_deg, 0.0, self.xi_arcsec, self.eta_arcsec, wrap=False)[0]
 
     @property
     def astronomic_lon_deg(self) -> float:
-        """Lambda = lambda + eta / cos(phi) (deg)."""
-        return self.lon_deg + self.eta_arcsec / 3600.0 / math.cos(math.radians(self.lat_deg))
+        """Lambda = lambda + eta / cos(phi) (deg, eq. 11, :func:`hil.dov.geodetic_to_astronomic`)."""
+        return geodetic_to_astronomic(self.lat_deg, self.lon_deg, 0.0, self.xi_arcsec, self.eta_arcsec, wrap=False)[1]
 
     def geodetic_rad(self) -> tuple[float, float, float]:
         """(lat_rad, lon_rad, height_m), the form hil.apparent takes for the site."""

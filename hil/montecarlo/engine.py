@@ -37,6 +37,7 @@ import numpy as np
 from hil.budget import Budget
 from hil.camera import project
 from hil.device import Device, nominal_device
+from hil.dov import astronomic_to_geodetic_rad
 from hil.metrics import azimuth_error_arcsec, position_error_m
 from hil.montecarlo import atmosphere, geometry as geo
 from hil.montecarlo.protocols import combine_fixes
@@ -473,17 +474,9 @@ def deflection_data_error(scn: Scenario, rng, n: int) -> np.ndarray:
     return scn.budget.deflection_error_arcsec(rng, n)
 
 
-def astronomic_to_geodetic_batch(lat, lon, az, xi_arcsec, eta_arcsec):
-    """Eqs. 11-12 on arrays (radians in and out, deflection in arcsec): phi = Phi - xi,
-    lambda = Lambda - eta / cos(phi), A_geodetic = A - eta tan(phi)."""
-    phi = lat - xi_arcsec * ARCSEC
-    lam = lon - eta_arcsec * ARCSEC / np.cos(phi)
-    return phi, np.mod(lam + np.pi, 2.0 * np.pi) - np.pi, np.mod(az - eta_arcsec * ARCSEC * np.tan(phi), 2.0 * np.pi)
-
-
 def _errors(scn: Scenario, lat, lon, az, comb) -> Trials:
     """Eq. 13-14 against the truth, and the signed components."""
-    phi, lam, azg = astronomic_to_geodetic_batch(comb.lat, comb.lon, comb.az, comb.dov[:, 0], comb.dov[:, 1])
+    phi, lam, azg = astronomic_to_geodetic_rad(comb.lat, comb.lon, comb.az, comb.dov[:, 0], comb.dov[:, 1])
     deg = 180.0 / np.pi
     ok = np.isfinite(phi)
     pos = np.where(ok, position_error_m(lat * deg, lon * deg, np.where(ok, phi, 0.0) * deg,

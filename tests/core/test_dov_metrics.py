@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from hil.dov import GridDeflection, astronomic_to_geodetic, geodetic_to_astronomic, load_deflection
+from hil.dov import (GridDeflection, astronomic_to_geodetic, astronomic_to_geodetic_rad, geodetic_to_astronomic,
+                     load_deflection)
 from hil.errors import InputError
 from hil.metrics import azimuth_error_arcsec, ecef, mean_and_ms, position_error_m
 
@@ -16,6 +17,30 @@ def test_eq11_12_and_inverse():
     back = geodetic_to_astronomic(phi, lam, az, 5.0, 3.0)
     # the inverse uses the geodetic latitude in sec/tan, as eq. 11 does: exact round trip
     assert np.allclose(back, (43.0 + 5 / 3600, 125.0, 64.0), atol=1e-12)
+
+
+def test_eq11_12_broadcast_and_radian_form():
+    """Arrays give, element by element, exactly the scalar results; the Monte Carlo's radian
+    form agrees with the degree form to rounding (1e-12 deg; ulps of 360 deg are 6e-14); wrap=False leaves Lambda and A
+    unwrapped, otherwise bit for bit the same."""
+    rng = np.random.default_rng(5)
+    lat, lon, az = rng.uniform(-70, 70, 20), rng.uniform(-180, 180, 20), rng.uniform(0, 360, 20)
+    xi, eta = rng.uniform(-30, 30, 20), rng.uniform(-30, 30, 20)
+    arr = astronomic_to_geodetic(lat, lon, az, xi, eta)
+    one = [astronomic_to_geodetic(*(float(x[i]) for x in (lat, lon, az, xi, eta))) for i in range(20)]
+    assert np.array_equal(np.array(arr).T, np.array(one))
+    inv = geodetic_to_astronomic(lat, lon, az, xi, eta)
+    one = [geodetic_to_astronomic(*(float(x[i]) for x in (lat, lon, az, xi, eta))) for i in range(20)]
+    assert np.array_equal(np.array(inv).T, np.array(one))
+    rad = astronomic_to_geodetic_rad(np.radians(lat), np.radians(lon), np.radians(az), xi, eta)
+    d_lon = (np.degrees(rad[1]) - arr[1] + 180.0) % 360.0 - 180.0
+    d_az = (np.degrees(rad[2]) - arr[2] + 180.0) % 360.0 - 180.0
+    assert np.allclose(np.degrees(rad[0]), arr[0], atol=1e-12) and np.allclose(d_lon, 0.0, atol=1e-12)
+    assert np.allclose(d_az, 0.0, atol=1e-12)
+    lat1, lon1, az1 = geodetic_to_astronomic(43.8, 179.9999, 359.9999, 5.0, 30.0, wrap=False)
+    assert lon1 > 180.0 and az1 > 360.0
+    assert geodetic_to_astronomic(43.8, 179.9999, 359.9999, 5.0, 30.0) == (
+        lat1, (lon1 + 180.0) % 360.0 - 180.0, az1 % 360.0)
 
 
 def test_grid_file_bilinear(tmp_path):
