@@ -21,7 +21,7 @@ from calibration.sky import SkyModel, star_obs
 from hil import frames as fr
 from hil.camera import Camera
 from hil.identify import identify_lost_in_space, load_index
-from hil.refraction import remove_refraction
+from hil.starfield import boresights_level, level_rays
 from hil.starindex import index_max_sep_rad
 from hil.units import ARCSEC, DEG
 
@@ -39,21 +39,13 @@ def identify_samples(data: SessionData, sky: SkyModel, cams: list[Camera], optio
         if progress:
             progress("identify", k, len(data.samples))
         r_b_a = fr.body_to_level(*(np.radians(s.tilt_deg) - bias))
-        obs_level, bores = [], []
-        for i, cam in enumerate(cams):
-            c = s.centroids[i]
-            if len(c):
-                lv = remove_refraction(cam.unproject_body(c.u, c.v) @ r_b_a.T, s.met, options.refraction_model)
-                obs_level.append(lv)
-                bores.append(fr.unit(lv.mean(axis=0)))
-            else:
-                obs_level.append(np.zeros((0, 3)))
-                bores.append(r_b_a @ cam.boresight_body)
+        obs_level = level_rays(cams, s.centroids, r_b_a, s.met, options.refraction_model)
+        bores = boresights_level(cams, obs_level, r_b_a)
         if sum(len(o) for o in obs_level) < 3:
             failed[s.index] = f"only {sum(len(o) for o in obs_level)} stars in the frames"
             continue
         ref = sky.geocentric_itrs(s.jd)[:sky.n_index]
-        ident = identify_lost_in_space(obs_level, np.array(bores), radius, ref, index,
+        ident = identify_lost_in_space(obs_level, bores, radius, ref, index,
                                        sigma_rad=options.identify_sigma_arcsec * ARCSEC,
                                        tolerance_rad=options.identify_tolerance_arcsec * ARCSEC)
         if not ident.ok:

@@ -38,7 +38,8 @@ from hil.errors import InputError
 from hil.iers import EarthOrientation, IERSRangeWarning
 from hil.identify import (CALIBRATION_SIGMA, Identification, gate_sigma, identify_lost_in_space, identify_tracking,
                           load_index)
-from hil.refraction import Met, apply_refraction, remove_refraction
+from hil.refraction import Met, apply_refraction
+from hil.starfield import boresights_level, level_rays
 from hil.starindex import index_max_sep_rad
 from hil.timescale import as_utc_jd
 from hil.units import ARCSEC
@@ -166,7 +167,6 @@ class Solver:
                                self.catalog.plx, self.eop)
         self.blended = blended_stars(self.catalog, base, self.options.blend_radius_arcsec,
                                      self.options.blend_delta_mag)
-        self._boresights_body = np.array([c.boresight_body for c in device.cameras])
         self._calibration = np.array([self._calibration_sigma(c) for c in device.cameras])
         self._gate_sigma = gate_sigma(float(self._calibration.max()))
         self._radius = np.array([c.half_diagonal_rad for c in device.cameras])
@@ -238,7 +238,7 @@ class Solver:
                 return Fix(ok=False, sample=sample, utc=utc_text, timings_ms=timings,
                            reason=f"only {n_obs} star(s) detected in all cameras; at least 2 are needed")
             t = time.perf_counter()
-            ident = self._identify(obs_level, ref, prior, prior_r, windowed=(attempt == "windows"))
+            ident = self._identify(obs_level, ref, prior, prior_r, r_b_a, windowed=(attempt == "windows"))
             timings["identify"] = timings.get("identify", 0.0) + 1e3 * (time.perf_counter() - t)
             if not ident.ok:
                 continue
@@ -392,17 +392,14 @@ class Solver:
     def _level_vectors(self, cents, r_b_a, met):
         """Centroids -> level-frame unit vectors with refraction removed (eqs. 2-4), and each
         star's 1-sigma direction error (rad): its centroid error and the model floor."""
-        rays, obs_sigma = [], []
+        obs_sigma = []
         for cam, c in zip(self.device.cameras, cents):
-            rays.append(cam.unproject_body(c.u, c.v) @ r_b_a.T if len(c) else np.zeros((0, 3)))
             sig_px = np.sqrt(0.5 * (c.sigma_u ** 2 + c.sigma_v ** 2))
             obs_sigma.append(np.hypot(sig_px / cam.f_px, self.options.model_floor_arcsec * ARCSEC))
-        # one refraction pass for all cameras (elementwise, so the same as camera by camera)
-        level = remove_refraction(np.concatenate(rays), met, self.options.refraction_model)
-        ends = np.cumsum([len(r) for r in rays])
-        return np.split(level, ends[:-1]), obs_sigma
+        return level_rays(self.device.cameras, cents, r_b_a, met, self.options.refraction_model), obs_sigma
 
-    def _identify(self, obs_level, ref, prior: Prior | None, prior_r, windowed: bool = False) -> Identification:
+    def _identify(self, obs_level, ref, prior: Prior | None, prior_r, r_b_a,
+                  windowed: bool = False) -> Identification:
         """Tracking when there is a prior, lost-in-space otherwise or when tracking the whole frames
         fails; ``windowed``: the stars were measured in windows about the prior's predictions
         (then a failed tracking is left for the caller to retry on the whole frames)."""
@@ -415,7 +412,7 @@ class Solver:
             if ident.ok or windowed:
                 ident.mode = "tracking"
                 return ident
-        bores = self._boresights_level(obs_level)
+        bores = boresights_level(self.device.cameras, obs_level, r_b_a)
         ident = identify_lost_in_space(obs_level, bores, self._radius, ref, self.index, sigma_rad=self._gate_sigma)
         ident.mode = "lost-in-space"
         return ident
@@ -441,14 +438,6 @@ class Solver:
         if ident.n_matched < 0.5 * n_windowed:
             return f"tracking explained {ident.n_matched} of the {n_windowed} stars found in the windows"
         return ""
-
-    def _boresights_level(self, obs_level) -> np.ndarray:
-        # boresights in the level frame are not needed exactly: the mean of each camera's rays
-        # (or the nominal body boresight when a camera saw nothing) bounds the field
-        out = []
-        for k, v in enumerate(obs_level):
-            out.append(fr.unit(v.mean(axis=0)) if len(v) else self._boresights_body[k])
-        return np.array(out)
 
     def _robust_wahba(self, b, ref, sig, keep):
         """Weighted SVD (weights 1/sigma^2; Markley's method, eq. 10, on vectors already checked
