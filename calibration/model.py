@@ -56,7 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from hil.camera import Camera
 from hil.camera import project as camera_project
-from hil.frames import body_to_camera
+from hil.frames import body_to_camera, perpendicular_basis
 from hil.units import ARCSEC
 
 #: The intrinsic slots of every camera, in this order (distortion as OpenCV's k1, k2, p1, p2).
@@ -456,20 +456,12 @@ def ray_angles_arcsec(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(np.linalg.norm(a - b, axis=-1), np.linalg.norm(a + b, axis=-1)) / ARCSEC
 
 
-def tangent_basis(r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (N,3) perpendicular to each unit ray r (N,3) and to each other."""
-    ref = np.where(np.abs(r[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
-    e1 = np.cross(r, ref)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return e1, np.cross(r, e1)
-
-
 def ray_jacobian(cam: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(N, 2, 10) derivative of the body-frame ray of pixel (u, v) in the two tangent directions
     (arcsec) with respect to :data:`CAMERA_PARAMS` (their units), by central differences."""
     p0 = camera_vector(cam)
     r0 = cam.unproject_body(u, v)
-    e1, e2 = tangent_basis(r0)
+    e1, e2 = perpendicular_basis(r0)
     out = np.zeros((r0.shape[0], 2, p0.size))
     for j, h in enumerate(_RAY_STEPS):
         dp = np.zeros_like(p0)

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.errors import BudgetFileError
+from hil.frames import perpendicular_basis
 from hil.tomlcheck import Field, check_table, check_value, read_toml
 from hil.units import ARCSEC
 
@@ -235,7 +236,7 @@ class Budget:
         in the plane perpendicular to it from an arbitrary but fixed reference axis."""
         v = np.atleast_2d(np.asarray(v, dtype=float))
         radius, psi = self.calibration_error(rng, v.shape[0])
-        e1, e2 = _perpendicular_basis(v)
+        e1, e2 = perpendicular_basis(v)
         r = radius * ARCSEC
         offset = np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2
         return np.cos(r)[:, None] * v + np.sin(r)[:, None] * offset
@@ -312,14 +313,6 @@ class Budget:
                 entry.update(low=s.low, high=s.high)
             out.setdefault(group, {})[item] = entry
         return out
-
-
-def _perpendicular_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (N, 3) perpendicular to each unit vector v and to each other."""
-    ref = np.where(np.abs(v[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
-    e1 = np.cross(v, ref)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return e1, np.cross(v, e1)
 
 
 def parse_budget(data: dict, source="<memory>") -> Budget:

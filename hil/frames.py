@@ -136,6 +136,15 @@ def angle_between(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arctan2(norm(a - b), norm(a + b))
 
 
+def perpendicular_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors (N, 3) perpendicular to each unit vector v (N, 3) and to each other
+    (a tangent basis; the reference axis is z, or x for vectors within 26 deg of z)."""
+    ref = np.where(np.abs(v[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
+    e1 = np.cross(v, ref)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return e1, np.cross(v, e1)
+
+
 def rotation_angle(r1: np.ndarray, r2: np.ndarray) -> float:
     """Angle (radians) of the rotation ``r1^T r2``, accurate at small angles."""
     d = r1.T @ r2

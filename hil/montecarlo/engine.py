@@ -38,6 +38,7 @@ from hil.budget import Budget
 from hil.camera import project
 from hil.device import Device, nominal_device
 from hil.dov import astronomic_to_geodetic_rad
+from hil.frames import perpendicular_basis
 from hil.metrics import azimuth_error_arcsec, position_error_m
 from hil.montecarlo import atmosphere, geometry as geo
 from hil.montecarlo.protocols import combine_fixes
@@ -406,7 +407,7 @@ def calibration_error(scn: Scenario, rng, v_body, fix, cam, q_n: int, bore_body)
     n_cam = bore_body.shape[0]
     radius, psi = scn.budget.calibration_error(rng, q_n * n_cam)
     b = np.tile(bore_body, (q_n, 1))
-    e1, e2 = geo.perpendicular_basis(b)
+    e1, e2 = perpendicular_basis(b)
     d = np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2
     axis = np.cross(b, d)
     idx = fix * n_cam + cam

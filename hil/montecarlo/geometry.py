@@ -11,6 +11,8 @@ from __future__ import annotations
 import erfa
 import numpy as np
 
+from hil.frames import perpendicular_basis
+
 HALF_PI = 0.5 * np.pi
 
 
@@ -96,14 +98,6 @@ def rotate_about(v: np.ndarray, axis: np.ndarray, angle: np.ndarray) -> np.ndarr
     kxv = np.cross(axis, v)
     kdv = np.sum(axis * v, axis=-1, keepdims=True)
     return v * c + kxv * s + axis * kdv * (1.0 - c)
-
-
-def perpendicular_basis(v: np.ndarray):
-    """Two unit vectors (K,3) perpendicular to unit vectors ``v`` (K,3) and to each other."""
-    ref = np.where(np.abs(v[:, 2:3]) < 0.9, np.array([[0.0, 0.0, 1.0]]), np.array([[1.0, 0.0, 0.0]]))
-    e1 = np.cross(v, ref)
-    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
-    return e1, np.cross(v, e1)
 
 
 def offset_on_circle(v: np.ndarray, radius: np.ndarray, psi: np.ndarray) -> np.ndarray:

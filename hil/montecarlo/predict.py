@@ -34,6 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ellipe
 
+from hil.frames import perpendicular_basis
 from hil.montecarlo import atmosphere, geometry as geo
 from hil.montecarlo.engine import (MonteCarloError, Scenario, Trials, deflection_data_error, draw_tilt, finish,
                                    observe, star_slots, streams)
@@ -99,12 +100,12 @@ def _calibration_displacement(scn: Scenario, rng, obs) -> np.ndarray:
     b = obs.v_level
     if scn.readings.calibration == "star":
         radius, psi = scn.budget.calibration_error(rng, b.shape[0])
-        e1, e2 = geo.perpendicular_basis(b)
+        e1, e2 = perpendicular_basis(b)
         return (radius * ARCSEC)[:, None] * (np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
     n_cam = obs.bore_body.shape[0]
     radius, psi = scn.budget.calibration_error(rng, obs.n_fix * n_cam)
     bb = np.tile(obs.bore_body, (obs.n_fix, 1))
-    e1, e2 = geo.perpendicular_basis(bb)
+    e1, e2 = perpendicular_basis(bb)
     axis = np.cross(bb, np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2)
     idx = obs.fix * n_cam + obs.cam
     return (radius[idx] * ARCSEC)[:, None] * np.cross(axis[idx], b)
