@@ -37,11 +37,13 @@ from hil.dov import ConstantDeflection, astronomic_to_geodetic
 from hil.errors import InputError
 from hil.iers import EarthOrientation, IERSRangeWarning
 from hil.identify import (CALIBRATION_SIGMA, Identification, gate_sigma, identify_lost_in_space, identify_tracking,
-                          kabsch, load_index)
-from hil.refraction import Met, apply_refraction, remove_refraction
+                          load_index)
+from hil.refraction import Met, apply_refraction
+from hil.starfield import boresights_level, level_rays
+from hil.starindex import index_max_sep_rad
 from hil.timescale import as_utc_jd
 from hil.units import ARCSEC
-from hil.wahba import attitude_covariance
+from hil.wahba import attitude_covariance, svd_rotation
 
 _NO_STARS = extract_centroids(np.zeros((64, 64), np.uint16))  # a camera without a frame: a blank
 #: A chi with 3 degrees of freedom exceeds this with probability 1e-5 (scipy.stats.chi.isf(1e-5, 3)).
@@ -159,12 +161,12 @@ class Solver:
         self.dov = dov if dov is not None else ConstantDeflection()
         base = catalog if catalog is not None else load_catalog()
         self.catalog = base.brighter_than(self.options.index_mag_limit)
-        self.index = load_index(self.catalog, self.options.index_mag_limit, self._max_sep(), progress=progress)
+        self.index = load_index(self.catalog, self.options.index_mag_limit, index_max_sep_rad(self.device.cameras),
+                                progress=progress)
         self.sky = ApparentSky(self.catalog.ra, self.catalog.dec, self.catalog.pmra, self.catalog.pmdec,
                                self.catalog.plx, self.eop)
         self.blended = blended_stars(self.catalog, base, self.options.blend_radius_arcsec,
                                      self.options.blend_delta_mag)
-        self._boresights_body = np.array([c.boresight_body for c in device.cameras])
         self._calibration = np.array([self._calibration_sigma(c) for c in device.cameras])
         self._gate_sigma = gate_sigma(float(self._calibration.max()))
         self._radius = np.array([c.half_diagonal_rad for c in device.cameras])
@@ -179,9 +181,6 @@ class Solver:
         if isinstance(rms, (int, float)) and math.isfinite(rms) and rms >= 0.0:
             return float(rms) / math.sqrt(2.0) * ARCSEC
         return self.options.calibration_sigma_arcsec * ARCSEC
-
-    def _max_sep(self) -> float:
-        return max(c.half_diagonal_rad for c in self.device.cameras) * 2.0 * 1.02
 
     # ------------------------------------------------------------------ per-sample solve
     def solve(self, frames: dict[str, np.ndarray], utc, tilt_deg, met: dict | Met | None, *,
@@ -239,7 +238,7 @@ class Solver:
                 return Fix(ok=False, sample=sample, utc=utc_text, timings_ms=timings,
                            reason=f"only {n_obs} star(s) detected in all cameras; at least 2 are needed")
             t = time.perf_counter()
-            ident = self._identify(obs_level, ref, prior, prior_r, windowed=(attempt == "windows"))
+            ident = self._identify(obs_level, ref, prior, prior_r, r_b_a, windowed=(attempt == "windows"))
             timings["identify"] = timings.get("identify", 0.0) + 1e3 * (time.perf_counter() - t)
             if not ident.ok:
                 continue
@@ -393,17 +392,14 @@ class Solver:
     def _level_vectors(self, cents, r_b_a, met):
         """Centroids -> level-frame unit vectors with refraction removed (eqs. 2-4), and each
         star's 1-sigma direction error (rad): its centroid error and the model floor."""
-        rays, obs_sigma = [], []
+        obs_sigma = []
         for cam, c in zip(self.device.cameras, cents):
-            rays.append(cam.unproject_body(c.u, c.v) @ r_b_a.T if len(c) else np.zeros((0, 3)))
             sig_px = np.sqrt(0.5 * (c.sigma_u ** 2 + c.sigma_v ** 2))
             obs_sigma.append(np.hypot(sig_px / cam.f_px, self.options.model_floor_arcsec * ARCSEC))
-        # one refraction pass for all cameras (elementwise, so the same as camera by camera)
-        level = remove_refraction(np.concatenate(rays), met, self.options.refraction_model)
-        ends = np.cumsum([len(r) for r in rays])
-        return np.split(level, ends[:-1]), obs_sigma
+        return level_rays(self.device.cameras, cents, r_b_a, met, self.options.refraction_model), obs_sigma
 
-    def _identify(self, obs_level, ref, prior: Prior | None, prior_r, windowed: bool = False) -> Identification:
+    def _identify(self, obs_level, ref, prior: Prior | None, prior_r, r_b_a,
+                  windowed: bool = False) -> Identification:
         """Tracking when there is a prior, lost-in-space otherwise or when tracking the whole frames
         fails; ``windowed``: the stars were measured in windows about the prior's predictions
         (then a failed tracking is left for the caller to retry on the whole frames)."""
@@ -416,7 +412,7 @@ class Solver:
             if ident.ok or windowed:
                 ident.mode = "tracking"
                 return ident
-        bores = self._boresights_level(obs_level)
+        bores = boresights_level(self.device.cameras, obs_level, r_b_a)
         ident = identify_lost_in_space(obs_level, bores, self._radius, ref, self.index, sigma_rad=self._gate_sigma)
         ident.mode = "lost-in-space"
         return ident
@@ -443,20 +439,12 @@ class Solver:
             return f"tracking explained {ident.n_matched} of the {n_windowed} stars found in the windows"
         return ""
 
-    def _boresights_level(self, obs_level) -> np.ndarray:
-        # boresights in the level frame are not needed exactly: the mean of each camera's rays
-        # (or the nominal body boresight when a camera saw nothing) bounds the field
-        out = []
-        for k, v in enumerate(obs_level):
-            out.append(fr.unit(v.mean(axis=0)) if len(v) else self._boresights_body[k])
-        return np.array(out)
-
     def _robust_wahba(self, b, ref, sig, keep):
         """Weighted SVD (weights 1/sigma^2; Markley's method, eq. 10, on vectors already checked
         here), then reject residuals above ``outlier_sigma``."""
         keep = keep.copy()
         w = 1.0 / sig ** 2
-        r_mat = kabsch(b[keep], ref[keep], w[keep])
+        r_mat = svd_rotation(b[keep], ref[keep], w[keep])
         for _ in range(5):
             res = fr.angle_between(b, ref @ r_mat.T)
             # a posteriori scale, robust: the residual angle of a star is Rayleigh distributed
@@ -470,7 +458,7 @@ class Solver:
             if np.array_equal(new_keep, keep):
                 break
             keep = new_keep
-            r_mat = kabsch(b[keep], ref[keep], w[keep])
+            r_mat = svd_rotation(b[keep], ref[keep], w[keep])
         return r_mat, keep, scale
 
     def _angle_covariance(self, r_mat, b, sig, res, cams) -> np.ndarray:

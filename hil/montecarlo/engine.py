@@ -35,7 +35,10 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from hil.budget import Budget
+from hil.camera import project
 from hil.device import Device, nominal_device
+from hil.dov import astronomic_to_geodetic_rad
+from hil.frames import perpendicular_basis
 from hil.metrics import azimuth_error_arcsec, position_error_m
 from hil.montecarlo import atmosphere, geometry as geo
 from hil.montecarlo.protocols import combine_fixes
@@ -332,8 +335,8 @@ def observe(scn: Scenario, rngs: dict, n: int) -> Observation:
 
     tr = trial_of[fix]
     v_op = np.einsum("kij,kj->ki", dev["r_b_op"][tr, cam], v_obs)
-    u, v, front = geo.project_rows(v_op, dev["f_px"][tr, cam], dev["pp"][tr, cam, 0], dev["pp"][tr, cam, 1],
-                                   dev["dist"][tr, cam] if dev["distorted"] else None)
+    u, v, front = project(v_op, dev["f_px"][tr, cam], dev["pp"][tr, cam],
+                          dev["dist"][tr, cam] if dev["distorted"] else None)
     inside = np.zeros(u.shape, bool)
     for c, k in enumerate(cams):
         sel = cam == c
@@ -404,7 +407,7 @@ def calibration_error(scn: Scenario, rng, v_body, fix, cam, q_n: int, bore_body)
     n_cam = bore_body.shape[0]
     radius, psi = scn.budget.calibration_error(rng, q_n * n_cam)
     b = np.tile(bore_body, (q_n, 1))
-    e1, e2 = geo.perpendicular_basis(b)
+    e1, e2 = perpendicular_basis(b)
     d = np.cos(psi)[:, None] * e1 + np.sin(psi)[:, None] * e2
     axis = np.cross(b, d)
     idx = fix * n_cam + cam
@@ -472,17 +475,9 @@ def deflection_data_error(scn: Scenario, rng, n: int) -> np.ndarray:
     return scn.budget.deflection_error_arcsec(rng, n)
 
 
-def astronomic_to_geodetic_batch(lat, lon, az, xi_arcsec, eta_arcsec):
-    """Eqs. 11-12 on arrays (radians in and out, deflection in arcsec): phi = Phi - xi,
-    lambda = Lambda - eta / cos(phi), A_geodetic = A - eta tan(phi)."""
-    phi = lat - xi_arcsec * ARCSEC
-    lam = lon - eta_arcsec * ARCSEC / np.cos(phi)
-    return phi, np.mod(lam + np.pi, 2.0 * np.pi) - np.pi, np.mod(az - eta_arcsec * ARCSEC * np.tan(phi), 2.0 * np.pi)
-
-
 def _errors(scn: Scenario, lat, lon, az, comb) -> Trials:
     """Eq. 13-14 against the truth, and the signed components."""
-    phi, lam, azg = astronomic_to_geodetic_batch(comb.lat, comb.lon, comb.az, comb.dov[:, 0], comb.dov[:, 1])
+    phi, lam, azg = astronomic_to_geodetic_rad(comb.lat, comb.lon, comb.az, comb.dov[:, 0], comb.dov[:, 1])
     deg = 180.0 / np.pi
     ok = np.isfinite(phi)
     pos = np.where(ok, position_error_m(lat * deg, lon * deg, np.where(ok, phi, 0.0) * deg,
