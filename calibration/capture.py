@@ -9,9 +9,10 @@ interrupted capture keeps everything before the interruption). Per position of t
    position skipped; the capture goes on);
 2. wait ``dwell_s`` for the table and head to settle;
 3. ``frames`` times, ``period_s`` apart: trigger the cameras, read the inclinometer
-   ``tilt_reads`` times (the line's ``tilt_deg`` is their mean, ``tilt_reads`` and
-   ``tilt_std_deg`` say how many and their scatter), the weather and the encoder, collect the
-   frames (:func:`hil.capture.take_sample`);
+   ``tilt_reads`` times during the exposure (the line's ``tilt_deg`` is their mean, ``tilt_n``
+   and ``tilt_sigma_deg`` say how many and its standard error: :class:`hil.sample.SampleLine`),
+   the weather and the encoder, collect the frames (:func:`hil.capture.take_sample`, the same
+   reading as hil capture and the field runner);
 4. count the stars in each frame (:func:`hil.centroid.extract_centroids`) for the live display
    and the line's ``"stars"`` (frames with none are counted in the report); flag the sample
    (``"calibration_flags"``, the fit sets it aside) when its weather is outside the plan's
@@ -72,21 +73,6 @@ class CaptureReport:
         return text
 
 
-def _average_tilt(devices: DeviceSet, first, n: int, errors: list[str]):
-    """Mean (deg) and sample standard deviation of ``first`` and n - 1 more readings."""
-    readings = [] if first is None else [list(first)]
-    for _ in range(max(n - 1, 0)):
-        try:
-            readings.append(list(devices.inclinometer.read().tilt_deg))
-        except DeviceError as exc:
-            errors.append(f"inclinometer: {exc}")
-    if not readings:
-        return None, None, 0
-    a = np.array(readings, dtype=float)
-    std = a.std(axis=0, ddof=1) if len(a) > 1 else np.zeros(2)
-    return a.mean(axis=0).tolist(), std.tolist(), len(a)
-
-
 def _count_stars(frames: dict, max_stars: int) -> dict:
     out = {}
     for name, img in frames.items():
@@ -134,13 +120,7 @@ def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, devic
             t_next = clock.now()
             for _ in range(n_frames):
                 clock.sleep_until(t_next)
-                line, frames, centre = take_sample(devices, index)
-                errs = list(line.get("errors", []))
-                if devices.inclinometer is not None and plan.tilt_reads > 1:
-                    mean, std, n = _average_tilt(devices, line["tilt_deg"], plan.tilt_reads, errs)
-                    line["tilt_deg"], line["tilt_std_deg"], line["tilt_reads"] = mean, std, n
-                if errs:
-                    line["errors"] = errs
+                line, frames, centre = take_sample(devices, index, tilt_reads=plan.tilt_reads)
                 line["plan_turntable_deg"] = float(angle)
                 stars = _count_stars(frames, max_stars) if count_stars else {}
                 if stars:

@@ -120,9 +120,9 @@ def read_session(folder, device: Device | str | Path | None = None, options: Fit
             c = extract_centroids(img, sigma_threshold=opts.sigma_threshold, max_stars=opts.max_stars_per_frame)
             empty[cam.name] += int(len(c) == 0)
             cents.append(c)
-        plan = line.raw.get("plan_turntable_deg")
+        plan = line.plan_turntable_deg
         tt = line.turntable_deg
-        position = float(plan) % 360.0 if isinstance(plan, (int, float)) else (
+        position = float(plan) % 360.0 if plan is not None else (
             round(tt % 360.0, 2) if tt is not None else None)
         samples.append(FrameSet(len(samples), line.sample, line.utc, as_utc_jd(line.utc),
                                 np.array(line.tilt_deg, dtype=float), met, tt, position, cents, tilt_weight(line)))
@@ -133,10 +133,11 @@ def read_session(folder, device: Device | str | Path | None = None, options: Fit
 
 def tilt_weight(line) -> int:
     """How many inclinometer readings the line's ``tilt_deg`` is the mean of: its weight in the
-    inclinometer fit (:func:`calibration.gauge.inclinometer_fit`). The capture's ``tilt_reads``;
-    1 when absent or not a positive integer. The one place the calibration reads the weight."""
-    reads = line.raw.get("tilt_reads", 1)
-    return int(reads) if isinstance(reads, int) and not isinstance(reads, bool) and reads >= 1 else 1
+    inclinometer fit (:func:`calibration.gauge.inclinometer_fit`). The line's ``tilt_n``
+    (:class:`hil.sample.SampleLine`, which reads old files' ``tilt_reads`` into it), whichever
+    path took the session (hil capture, a field run, a calibration capture); 1 when absent.
+    The one place the calibration reads the weight."""
+    return line.tilt_n if line.tilt_n is not None else 1
 
 
 def _unusable(line) -> str:
@@ -147,7 +148,7 @@ def _unusable(line) -> str:
         return "no inclinometer reading" + (f" ({'; '.join(line.errors)})" if line.errors else "")
     if line.met is None:
         return "no weather reading (refraction cannot be modelled)"
-    flags = line.raw.get("calibration_flags") or []
+    flags = line.calibration_flags
     if flags:
         return "flagged by the capture: " + "; ".join(str(f) for f in flags)
     return ""

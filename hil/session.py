@@ -37,14 +37,15 @@ import struct
 import zlib
 from collections import deque
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Iterator
 
 import numpy as np
 
 from hil.device import Device, load_device, save_device
 from hil.errors import SessionError, WriteError
+from hil.sample import (FRAME_UTC_SLACK_S, MET_FIELDS, Sample, SampleLine, _finite, _refused,  # noqa: F401 (re-exported)
+                        _sample_from_line, frame_time_problems, path_problem)
 from hil.timescale import utc_now_iso
 
 SESSION_JSON = "session.json"
@@ -61,12 +62,6 @@ MAX_DEVICE_BYTES = 4 << 20
 MAX_FRAME_BYTES = 256 << 20
 MAX_FRAME_PIXELS = 64 << 20
 
-#: How far (s) a camera's own mid-exposure time stamp (``frame_utc``) may be from the sample's
-#: ``utc`` beyond half the longest exposure of the sample: cameras are triggered together, so
-#: their mid-exposure instants differ by half their exposures' difference. Further off is
-#: another sample's frame or a camera clock that is wrong (0.1 s of time is 1.5" of Earth
-#: rotation, more than the solver's error budget allows).
-FRAME_UTC_SLACK_S = 0.1
 
 
 def write_atomic(path: Path, data: bytes, what: str = "could not write the file", *, tmp: Path | None = None,
@@ -242,75 +237,6 @@ def read_frame(path: Path) -> np.ndarray:
     return img
 
 
-@dataclass
-class Sample:
-    """One line of samples.jsonl (docs/formats.md). Angles in degrees, UTC as ISO 8601 text.
-
-    errors: what is wrong with the line (``FILE:LINE: field 'F': ...``) and the device errors the
-    line itself records. refused: why the line cannot be used at all ("" when it can: not UTF-8,
-    not JSON, no sample number or UTC, a duplicate sample number). frame_problems: camera -> why
-    its frame is not used (a path that leaves the folder, a time stamp that disagrees with
-    ``utc``)."""
-
-    sample: int
-    utc: str | None
-    tilt_deg: tuple[float, float] | None
-    met: dict | None
-    turntable_deg: float | None
-    frames: dict[str, str | None]
-    errors: list[str] = field(default_factory=list)
-    line: int = 0
-    raw: dict = field(default_factory=dict, repr=False)
-    truth: dict | None = field(default=None, repr=False)
-    refused: str = ""
-    frame_problems: dict[str, str] = field(default_factory=dict)
-
-    def to_json(self) -> dict:
-        out = dict(self.raw)
-        out.update(
-            {
-                "sample": self.sample,
-                "utc": self.utc,
-                "tilt_deg": None if self.tilt_deg is None else list(self.tilt_deg),
-                "met": self.met,
-                "turntable_deg": self.turntable_deg,
-                "frames": self.frames,
-            }
-        )
-        if self.errors:
-            out["errors"] = list(self.errors)
-        if self.truth is not None:
-            out["truth"] = self.truth
-        return out
-
-
-def _refused(where: str, lineno: int, msg: str) -> Sample:
-    return Sample(-1, None, None, None, None, {}, [f"{where}: {msg}"], lineno, refused=f"{where}: {msg}")
-
-
-def _finite(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
-
-
-#: The met fields of a line: (key, unit, lowest, highest). A pressure of 0 is no atmosphere.
-MET_FIELDS = (("temperature_c", "deg C", -100.0, 80.0), ("pressure_hpa", "hPa", 0.0, 1200.0),
-              ("humidity_pct", "%", 0.0, 100.0))
-
-
-def path_problem(rel) -> str:
-    """Why ``rel`` cannot name a file of a session folder ("" when it can): it must be a
-    non-empty relative path with '/' separators and no '..'."""
-    if not isinstance(rel, str):
-        return f"expected a path relative to the session folder, got {rel!r}"
-    if not rel.strip() or "\x00" in rel:
-        return f"expected a path relative to the session folder, got {rel!r}"
-    if rel.startswith(("/", "\\")) or (len(rel) > 1 and rel[1] == ":"):
-        return f"{rel!r} is an absolute path; paths in a session are relative to its folder"
-    if "\\" in rel or ".." in PurePosixPath(rel).parts:
-        return f"{rel!r} leaves the session folder ('..' or '\\'); paths in a session stay inside it"
-    return ""
-
-
 def resolve_inside(folder: Path, rel, *, file=None, line: int | None = None, field: str | None = None) -> Path:
     """The file ``rel`` names in ``folder``, resolved (symbolic links followed) and checked to be
     inside it; SessionError naming ``file``, ``line`` and ``field`` otherwise."""
@@ -323,126 +249,6 @@ def resolve_inside(folder: Path, rel, *, file=None, line: int | None = None, fie
         raise SessionError(f"{rel!r} is a symbolic link that leads outside the session folder (to {full})",
                            file=file, line=line, field=field)
     return full
-
-
-def _utc_seconds(text: str) -> float:
-    """An ISO 8601 UTC string as seconds (two-part JD x 86400, for differences); ValueError."""
-    from hil.timescale import parse_utc
-
-    jd1, jd2 = parse_utc(text)
-    return (jd1 - 2451545.0) * 86400.0 + jd2 * 86400.0
-
-
-def frame_time_problems(utc, frame_utc, exposure_s=None) -> dict[str, str]:
-    """Cameras whose own mid-exposure time stamp (``frame_utc``: camera -> ISO UTC) cannot be
-    read or lies further from the sample's ``utc`` than half the sample's longest exposure
-    (``exposure_s``: camera -> s) plus :data:`FRAME_UTC_SLACK_S`; camera -> why."""
-    if not isinstance(frame_utc, dict) or not isinstance(utc, str):
-        return {}
-    try:
-        t0 = _utc_seconds(utc)
-    except ValueError:
-        return {}
-    exps = [e for e in (exposure_s.values() if isinstance(exposure_s, dict) else ()) if _finite(e) and e > 0]
-    tol = FRAME_UTC_SLACK_S + 0.5 * max(exps, default=0.0)
-    out = {}
-    for cam, t in frame_utc.items():
-        if t is None:
-            continue
-        try:
-            if not isinstance(t, str):
-                raise ValueError(f"expected an ISO 8601 UTC string, got {t!r}")
-            dt = _utc_seconds(t) - t0
-        except ValueError as exc:
-            out[str(cam)] = f"field 'frame_utc.{cam}': {exc}; the frame is not used"
-            continue
-        if abs(dt) > tol:
-            out[str(cam)] = (f"field 'frame_utc.{cam}': the frame was stamped {t}, {dt:+.3f} s from the sample's utc "
-                             f"{utc} (more than {tol:.3f} s): another sample's frame or a wrong clock; not used")
-    return out
-
-
-def _sample_from_line(text: str, lineno: int, path: Path) -> Sample:
-    """Parse one line; problems go to ``errors`` with the file, line and field."""
-    where = f"{path}:{lineno}"
-    try:
-        raw = json.loads(text)
-    except json.JSONDecodeError as exc:
-        return _refused(where, lineno, f"not valid JSON ({exc.msg} at column {exc.colno})")
-    except RecursionError:
-        return _refused(where, lineno, "not valid JSON (nested too deeply)")
-    if not isinstance(raw, dict):
-        return _refused(where, lineno, "a line must be a JSON object")
-    listed = raw.get("errors") or []
-    errors = [str(e) for e in listed] if isinstance(listed, list) else []
-    refused: list[str] = []
-
-    def bad(fieldname: str, msg: str, fatal: bool = False):
-        text = f"{where}: field '{fieldname}': {msg}"
-        errors.append(text)
-        if fatal:
-            refused.append(text)
-
-    if not isinstance(listed, list):
-        bad("errors", f"expected a list of messages, got {listed!r}")
-    n = raw.get("sample")
-    if not isinstance(n, int) or isinstance(n, bool) or n < 0:
-        bad("sample", f"expected an integer >= 0, got {n!r}", fatal=True)
-        n = -1
-    utc = raw.get("utc")
-    if not isinstance(utc, str):
-        bad("utc", f"expected an ISO 8601 UTC string, got {utc!r}", fatal=True)
-        utc = None
-    else:
-        try:
-            _utc_seconds(utc)
-        except ValueError as exc:
-            bad("utc", str(exc), fatal=True)
-            utc = None
-    tilt = raw.get("tilt_deg")
-    if tilt is not None:
-        if not isinstance(tilt, list) or len(tilt) != 2 or not all(_finite(x) and abs(x) <= 90.0 for x in tilt):
-            bad("tilt_deg", f"expected two finite numbers in [-90, 90] (deg), got {tilt!r}")
-            tilt = None
-        else:
-            tilt = (float(tilt[0]), float(tilt[1]))
-    met = raw.get("met")
-    if met is not None:
-        if not isinstance(met, dict):
-            bad("met", f"expected an object, got {met!r}")
-            met = None
-        else:
-            for key, unit, lo, hi in MET_FIELDS:
-                v = met.get(key)
-                if not (_finite(v) and lo <= v <= hi):
-                    bad(f"met.{key}", f"expected a number in [{lo:g}, {hi:g}] ({unit}), got {v!r}")
-                    met = None
-                    break
-    tt = raw.get("turntable_deg")
-    if tt is not None and not _finite(tt):
-        bad("turntable_deg", f"expected a number (deg), got {tt!r}")
-        tt = None
-    frames = raw.get("frames") or {}
-    problems: dict[str, str] = {}
-    if not isinstance(frames, dict):
-        bad("frames", f"expected an object camera -> path, got {frames!r}")
-        frames = {}
-    else:
-        frames = dict(frames)
-        for cam, rel in frames.items():
-            if rel is None:
-                continue
-            problem = path_problem(rel)
-            if problem:
-                bad(f"frames.{cam}", problem)
-                problems[str(cam)] = f"{where}: field 'frames.{cam}': {problem}"
-                frames[cam] = None
-    for cam, msg in frame_time_problems(utc, raw.get("frame_utc"), raw.get("exposure_s")).items():
-        errors.append(f"{where}: {msg}")
-        problems.setdefault(cam, f"{where}: {msg}")
-    truth = raw.pop("truth", None)
-    return Sample(n, utc, tilt, met, None if tt is None else float(tt), frames, errors, lineno, raw, truth,
-                  "; ".join(refused), problems)
 
 
 def _check_meta(meta: dict, path: Path) -> None:

@@ -17,7 +17,8 @@ from mocks.twin import Faults
 @pytest.mark.slow  # the acceptance capture and calibration (session fixture)
 def test_capture_records_plan_averaged_tilt_and_star_counts(acceptance):
     """The acceptance capture: 64 lines, 8 per plan angle in the plan's order, each with the mean
-    of 10 inclinometer readings (their scatter ~ the budget's 0.001 deg t noise, so 1-6"), a live
+    of 10 inclinometer readings (their scatter ~ the budget's 0.001 deg t noise, so 1-6", and the
+    standard error of the mean that scatter / sqrt(10)), a live
     star count per camera (the twin at Hp <= 8 shows 8-25 stars in a 4.5 x 3.4 deg field), the
     plan in session.json; the progress callback saw every sample."""
     folder, plan = acceptance["folder"], acceptance["plan"]
@@ -26,7 +27,8 @@ def test_capture_records_plan_averaged_tilt_and_star_counts(acceptance):
     assert [ln["plan_turntable_deg"] for ln in lines[::8]] == list(plan.positions)
     for ln in lines:
         # sample std of 10 t-distributed readings of 3.6": chi-like, 0.5-10" covers it far out
-        assert ln["tilt_reads"] == 10 and all(0.5 < s * 3600 < 10.0 for s in ln["tilt_std_deg"])
+        assert ln["tilt_n"] == 10 and all(0.5 < s * 3600 * np.sqrt(10) < 10.0 for s in ln["tilt_sigma_deg"])
+        assert "tilt_reads" not in ln and "tilt_std_deg" not in ln
         assert all(1 <= n <= 40 for n in ln["stars"].values())
         assert abs((ln["turntable_deg"] - ln["plan_turntable_deg"] + 180) % 360 - 180) * 3600 < 5.0
     assert json.loads((folder / "session.json").read_text())["calibration_plan"]["calibration"]["tilt_reads"] == 10
