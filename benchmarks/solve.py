@@ -186,7 +186,7 @@ def bench_ours(solver, samples, rng, repeat: int = 3) -> dict:
         sc = s["scene"]
         # per sample, in the order a session meets them: lost-in-space at a new time (cold
         # apparent-place cache), then tracking at camera rate (prior = the last fix moved by
-        # TRACK_STEP_DEG, sigma 0.01 deg as hil.batch uses), then tracking from a rough prior
+        # TRACK_STEP_DEG, sigma 0.01 deg as hil.resolve uses), then tracking from a rough prior
         priors = {}
         for mode in modes[1:]:
             size = TRACK_STEP_DEG if mode == "tracking" else TRACK_OFFSET_DEG

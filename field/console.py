@@ -1,5 +1,7 @@
 """The operator's live view of a running field session (rich): progress, the current fix, the
-running error figures against the surveyed reference, and the status of every device.
+running error figures (against the twin's truth on a twin session, else the surveyed reference:
+the summary's scoring, :class:`hil.score.Scorer`, and the panel says which), and the status of
+every device.
 
 :class:`LiveView` implements the four calls :func:`field.runner.run_session` makes on a view
 (``start(total, plan)``, ``update(stats)`` with a :class:`field.summary.RunningStats`,
@@ -54,7 +56,7 @@ def error_panel(stats) -> Panel:
     """Running eq. 15 figures of the per-fix errors and the combined estimate's errors."""
     run = stats.running()
     t = Table(box=None, padding=(0, 1))
-    t.add_column("against the reference", style="bold")
+    t.add_column(stats.label, style="bold")
     t.add_column("position", justify="right")
     t.add_column("azimuth", justify="right")
     (pm, pms), (am, ams) = run["position_m"], run["azimuth_arcsec"]

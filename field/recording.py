@@ -32,8 +32,9 @@ Entities (units in the names; angles in degrees unless they say arcsec):
 * ``fix/latitude_deg``, ``fix/longitude_deg``, ``fix/azimuth_deg`` (geodetic),
   ``fix/astronomic/...`` (the same before eqs. 11-12), ``fix/stars_used``,
   ``fix/residual_rms_arcsec``;
-* ``errors/position_m``, ``errors/azimuth_arcsec``: against the surveyed reference (eqs. 13-14;
-  the azimuth reference is the reference azimuth plus the encoder angle);
+* ``errors/position_m``, ``errors/azimuth_arcsec``: geodetic errors as the summary scores them
+  (eqs. 13-14, :class:`hil.score.Scorer`): against the twin's truth on a twin session, else the
+  surveyed reference (the azimuth reference is then the reference azimuth plus the encoder angle);
 * ``sensors/tilt/rho_deg``, ``sensors/tilt/tau_deg``, ``sensors/met/temperature_c``,
   ``sensors/met/pressure_hpa``, ``sensors/met/humidity_pct``, ``sensors/turntable_deg``;
 * ``timing/lateness_ms`` (trigger against schedule), ``timing/solve_ms``;
@@ -73,7 +74,7 @@ SCALARS = (
 
 def scalar_values(line: dict, rec: dict, row: dict) -> dict[str, float]:
     """The scalar entities of one sample (entity -> value), from its samples.jsonl line, its
-    fix record and its errors against the reference; entities without a value are left out.
+    fix record and its errors (:class:`hil.score.Scorer`); entities without a value are left out.
     Tests compare the recording with these same files."""
     out: dict[str, float] = {}
     if rec.get("ok"):
@@ -198,7 +199,7 @@ class Recorder:
             self.rec.set_time("device_time", timestamp=as_utc(utc))
 
     def log_sample(self, line: dict, frames: dict, fix, row: dict) -> None:
-        """Log one sample: its line (samples.jsonl), frames, Fix and errors against the reference."""
+        """Log one sample: its line (samples.jsonl), frames, Fix and errors (:meth:`hil.score.Scorer.one`)."""
         rr = self.rr
         k = int(line["sample"])
         self._set_time(k, line.get("utc"))

@@ -63,13 +63,13 @@ import numpy as np
 from drivers.base import DeviceError, DeviceSet
 from hil.capture import call_device, read_devices
 from hil.device import Device
-from hil.dov import ConstantDeflection
 from field.recording import RECORDING, recording_files
-from hil.batch import cameras_warning
 from hil.errors import HilError, SessionError, WriteError
 from hil.session import (DEVICE_TOML, FRAMES, PNG_MODES, SAMPLES, SESSION_JSON, JsonLines, Session, SessionWriter,
-                         dumps_line, frame_time_problems, read_regular, write_atomic, write_json_atomic, write_png)
-from hil.solve import Fix, Prior, Solver
+                         dumps_line, read_regular, write_atomic, write_json_atomic, write_png)
+from hil.resolve import Resolver, site_solver, solve_recorded
+from hil.score import Scorer
+from hil.solve import Fix, Solver
 from hil.units import ARCSEC
 
 FIXES = "fixes.jsonl"
@@ -618,62 +618,12 @@ class RecordWriter(threading.Thread):
 
 
 # ------------------------------------------------------------------------------- solving
-class Tracker:
-    """Priors for the solver: none for the first sample (lost-in-space), then the last good fix
-    with its azimuth moved by the turntable's change since (sigma 0.01 deg, as hil.batch)."""
-
-    def __init__(self):
-        self.last: Fix | None = None
-        self.last_tt = 0.0
-
-    def prior(self, turntable_deg: float | None, plan_deg: float) -> Prior | None:
-        if self.last is None:
-            return None
-        tt = plan_deg if turntable_deg is None else turntable_deg
-        return Prior(self.last.lat_deg, self.last.lon_deg, (self.last.azimuth_deg + tt - self.last_tt) % 360.0,
-                     sigma_deg=0.01)
-
-    def update(self, fix: Fix, turntable_deg: float | None, plan_deg: float) -> None:
-        if fix.ok:
-            self.last, self.last_tt = fix, (plan_deg if turntable_deg is None else turntable_deg)
-
-
 def fix_line(fix: Fix, line: dict) -> dict:
     """The fix record (docs/formats.md) of a sample, with its plan and encoder angles (deg)."""
     rec = fix.record()
     rec["plan_turntable_deg"] = line.get("plan_turntable_deg")
     rec["turntable_deg"] = line.get("turntable_deg")
     return rec
-
-
-def solve_line(solver: Solver, line: dict, frames: dict, prior: Prior | None, height_m: float | None) -> Fix:
-    """Solve a sample from its line and frames in memory; a sample without usable data gives
-    ``ok: false`` with the reason (device errors first). A frame whose own time stamp disagrees
-    with the line's ``utc`` (:func:`hil.session.frame_time_problems`) is not used. A sample
-    solved without one of the device's cameras says so in its warnings. The solver removes its
-    device file's inclinometer bias from the reading (reading = true tilt + bias). A solver
-    that raises (a bug) gives ``ok: false`` with the exception, so one sample cannot end a
-    session."""
-    cams = solver.device.camera_names
-    bad_time = frame_time_problems(line.get("utc"), line.get("frame_utc"), line.get("exposure_s"))
-    usable = {k: v for k, v in frames.items() if v is not None and k in cams and k not in bad_time}
-    problems = [e for e in line.get("errors", []) if "warning" not in e and "reconnected" not in e]
-    problems += [f"camera {k}: {m}" for k, m in bad_time.items()]
-    if not usable:
-        return Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                   reason="; ".join(problems) or "no frames")
-    try:
-        fix = solver.solve(usable, line["utc"], line.get("tilt_deg"), line.get("met"), prior=prior,
-                           sample=line["sample"], height_m=height_m)
-    except Exception as exc:  # noqa: BLE001 -- see the docstring
-        return Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                   reason=f"solver failed: {type(exc).__name__}: {exc}")
-    if not fix.ok and problems:
-        fix.reason = "; ".join(problems + [fix.reason])
-    elif fix.ok and len(usable) < len(cams):
-        why = [e for e in problems if any(c in e for c in cams if c not in usable)]
-        fix.warnings.insert(0, cameras_warning(usable, cams, why))
-    return fix
 
 
 def _fast_clock(devices: DeviceSet) -> bool:
@@ -960,9 +910,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     for name, data in (twin_files or {}).items():
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / name, data, "could not write the twin's file")
-    dov = ConstantDeflection(*site["dov_arcsec"]) if site and site.get("dov_arcsec") else None
-    solver = solver or Solver(device, dov=dov)
-    height = (site or {}).get("height_m")
+    solver = solver or site_solver(device, site)
     result = RunResult(out, first + len(angles), first_sample=first)
     if left:
         result.notes.append(f"--overwrite left what the suite does not write: {', '.join(left)}")
@@ -991,7 +939,9 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                             jpeg_quality=config.jpeg_quality, site=site, reference=reference, plan=plan,
                             bias_deg=device.inclinometer_bias_deg,
                             recording_id=writer.meta.get("field", {}).get("recording_id"))
-    stats = summ.RunningStats(site, reference, devices=[d.name for d in devices.instruments()])
+    truth = session.truth if state is not None else truth  # what the live figures are scored against
+    stats = summ.RunningStats(site, reference, devices=[d.name for d in devices.instruments()],
+                              scorer=Scorer.for_run(site, reference, truth))
     view = view or _NullView()
     stop = threading.Event()
     q: queue.Queue = queue.Queue(maxsize=config.queue_samples)
@@ -999,7 +949,6 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                       first=first, t_start=None if state is None else state.t_start)
     records = RecordWriter(writer, fixes, recorder, result, config.reserve_bytes, stop, disk_usage, png)
     records.timeout_s = config.writer_timeout_s
-    tracker = Tracker()
     requests = StopRequests(stop, view.notice)
     old_switch = sys.getswitchinterval()
     t0 = time.perf_counter()
@@ -1010,9 +959,11 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
             sys.setswitchinterval(0.001)  # the acquisition thread wakes on time even while others compute
             records.start()
             if state is not None:
-                _solve_unsolved(state.unsolved, session, solver, records, stats, height, requests)
+                _solve_unsolved(state.unsolved, session, Resolver(solver, site=site, reference=reference), records,
+                                stats, requests)
             acq.start()
-            _process(q, acq, records, solver, tracker, stats, view, result, height, on_sample, requests)
+            _process(q, acq, records, Resolver(solver, site=site, reference=reference), stats, view, result, on_sample,
+                     requests)
             quick = False
         finally:
             sys.setswitchinterval(old_switch)
@@ -1023,7 +974,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     return result
 
 
-def _process(q, acq, records, solver, tracker, stats, view, result, height, on_sample, requests) -> None:
+def _process(q, acq, records, resolver, stats, view, result, on_sample, requests) -> None:
     """The session loop (main thread): every sample acquisition queues is solved (unless a
     second stop request came) and handed to the writer, until acquisition has ended and its
     queue is empty. Stop requests are only read here, between samples."""
@@ -1047,15 +998,13 @@ def _process(q, acq, records, solver, tracker, stats, view, result, height, on_s
             return
         result.taken += 1
         line = item.line
-        plan_deg = float(line["plan_turntable_deg"])
         if records.error:
             fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"), reason="not solved: not recorded")
         elif requests.count >= 2:
             fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
                       reason=f"not solved: the run was stopped twice ({requests.signal}); 'hil field replay' solves it")
         else:
-            fix = solve_line(solver, line, item.frames, tracker.prior(line.get("turntable_deg"), plan_deg), height)
-            tracker.update(fix, line.get("turntable_deg"), plan_deg)
+            fix = resolver.solve(line, item.frames)
         row = stats.update(line, fix)
         _hand_over(records, _Job(line, item.frames, fix, row), result, records.timeout_s)
         view.update(stats)
@@ -1083,14 +1032,13 @@ def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: f
     result.not_recorded_samples.append(int(job.line["sample"]))
 
 
-def _solve_unsolved(samples, session, solver, records, stats, height, requests) -> None:
+def _solve_unsolved(samples, session, resolver, records, stats, requests) -> None:
     """A resumed session's recorded samples without a fix record: solved from their files and
     given to the writer as fix records (and to the recording) before the new samples."""
-    tracker = Tracker()
     for sample in samples:
         if requests.count:
             return
-        line, frames, fix = solve_recorded(session, sample, solver, tracker, height)
+        line, frames, fix = solve_recorded(resolver, session, sample)
         row = stats.update(line, fix)
         _hand_over(records, _Job(line, frames, fix, row, recorded=True), records.result, records.timeout_s)
 
@@ -1283,54 +1231,21 @@ def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]
     return cal, path
 
 
-def solve_recorded(session: Session, sample, solver: Solver, tracker: Tracker, height_m) -> tuple[dict, dict, Fix]:
-    """Solve one recorded sample from the session's files as the runner solved it live
-    (tracking from ``tracker``): (its line, its frames, its Fix). A frame that cannot be read
-    is left out with its reason among the line's errors; a line that cannot be used at all
-    (:attr:`hil.session.Sample.refused`) is not solved."""
-    line = sample.to_json()
-    line.pop("truth", None)
-    frames, problems = {}, []
-    for cam in solver.device.camera_names:
-        try:
-            frames[cam] = session.frame(sample, cam)
-        except SessionError as exc:
-            frames[cam] = None
-            if sample.frames.get(cam) is not None or cam in sample.frame_problems:
-                problems.append(f"camera {cam}: {exc}")
-    if sample.refused or sample.utc is None:
-        return line, frames, Fix(ok=False, sample=sample.sample if sample.sample >= 0 else None, utc=sample.utc,
-                                 reason=sample.refused or "; ".join(sample.errors) or "no UTC")
-    solve_with = dict(line, errors=list(dict.fromkeys(list(line.get("errors", [])) + problems)))
-    plan_deg = float(line.get("plan_turntable_deg") or 0.0)
-    fix = solve_line(solver, solve_with, frames, tracker.prior(line.get("turntable_deg"), plan_deg), height_m)
-    tracker.update(fix, line.get("turntable_deg"), plan_deg)
-    return line, frames, fix
-
-
 def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None) -> dict:
     """Re-solve every recorded sample of a session (e.g. with a new calibration) as the runner
-    did (lost-in-space first, tracking after), into ``out`` (default ``FOLDER/replay``):
-    fixes.jsonl and the summary. ``device``: a Device or device file (default: the session's).
-    Returns the summary."""
+    did (:mod:`hil.resolve`: the site prior first, tracking after), into ``out`` (default
+    ``FOLDER/replay``): fixes.jsonl and the summary. ``device``: a Device or device file
+    (default: the session's). Returns the summary."""
     from field import summary as summ
-    from hil.device import load_device
+    from hil.resolve import solve_session_lines
 
     session = Session(folder)
-    dev = device if isinstance(device, Device) else (load_device(device) if device else session.device())
-    site = session.site or {}
-    dov = ConstantDeflection(*site["dov_arcsec"]) if site.get("dov_arcsec") else None
-    solver = solver or Solver(dev, dov=dov)
     dest = Path(out) if out is not None else session.folder / "replay"
     dest.mkdir(parents=True, exist_ok=True)
-    tracker = Tracker()
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)
     try:
-        for sample in session.samples():
-            line, _, fix = solve_recorded(session, sample, solver, tracker, site.get("height_m"))
+        for line, fix in solve_session_lines(folder, device, solver=solver, progress=progress):
             fixes.write(fix_line(fix, line))
-            if progress is not None:
-                progress(fix)
     finally:
         fixes.close()
     meta = {"replay_of": str(session.folder), "device": str(device) if device is not None else "session's"}

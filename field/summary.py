@@ -40,9 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.dov import astronomic_to_geodetic, geodetic_to_astronomic
+from hil.dov import astronomic_to_geodetic
 from hil.errors import WriteError
-from hil.metrics import azimuth_error_arcsec, mean_and_ms, position_error_m, signed_angle_deg
+from hil.metrics import mean_and_ms
+from hil.score import Scorer
 from hil.session import FRAMES, Session, json_lines, resolve_inside, write_atomic, write_json_atomic
 
 SUMMARY_JSON = "summary.json"
@@ -52,54 +53,6 @@ FIG10 = "fig10_azimuth_error.png"
 #: The paper's field results (section 5): first run, second run after fine levelling (M, MS).
 PAPER_FIELD = {"run 1": {"position_m": (193.4, 7.1), "azimuth_arcsec": (8.1, 1.9)},
                "run 2": {"position_m": (163.0, 7.6), "azimuth_arcsec": (3.5, 1.5)}}
-
-
-# ------------------------------------------------------------------------ reference values
-def reference_azimuth(reference: dict | None, site: dict | None) -> tuple[float, float] | None:
-    """(astronomic, geodetic) azimuth of X_B at turntable 0 (deg) from session.json's
-    ``reference`` (``kind`` "geodetic", the default, or "astronomic") and the site's deflection
-    data (eq. 12: A_geodetic = A - eta tan(phi)); None without a reference azimuth."""
-    if not reference or reference.get("azimuth_deg") is None:
-        return None
-    az = float(reference["azimuth_deg"])
-    if not site:
-        return az, az
-    xi, eta = site.get("dov_arcsec") or (0.0, 0.0)
-    shift = eta / 3600.0 * math.tan(math.radians(float(site["lat_deg"])))
-    if reference.get("kind", "geodetic") == "astronomic":
-        return az, (az - shift) % 360.0
-    return (az + shift) % 360.0, az
-
-
-def reference_astronomic(site: dict) -> tuple[float, float]:
-    """The reference plumb line (deg) from the geodetic site and its deflection data (eq. 11)."""
-    xi, eta = site.get("dov_arcsec") or (0.0, 0.0)
-    lat, lon, _ = geodetic_to_astronomic(float(site["lat_deg"]), float(site["lon_deg"]), 0.0, xi, eta)
-    return lat, lon
-
-
-def _position_error(lat0, lon0, lat, lon, h) -> np.ndarray:
-    """Eq. 13 (m) of arrays of fixes, NaN (without a warning) where a fix is missing."""
-    lat, lon = np.asarray(lat, float), np.asarray(lon, float)
-    out = np.full(np.broadcast(lat, lon).shape, np.nan)
-    ok = np.isfinite(lat) & np.isfinite(lon)
-    if ok.any():
-        out[ok] = position_error_m(lat0, lon0, np.broadcast_to(lat, out.shape)[ok], np.broadcast_to(lon, out.shape)[ok], h)
-    return out if out.ndim else float(out)
-
-
-def reference_errors(geo_lat, geo_lon, geo_az, turntable_deg, site: dict | None, reference: dict | None):
-    """Per-fix (position m, azimuth arcsec) of geodetic fixes against the surveyed site and the
-    reference azimuth plus the encoder angle (eq. 13-14); NaN where a reference is missing."""
-    geo_lat, geo_lon, geo_az, tt = (np.asarray(x, float) for x in (geo_lat, geo_lon, geo_az, turntable_deg))
-    pos = np.full(geo_lat.shape, np.nan)
-    az = np.full(geo_lat.shape, np.nan)
-    if site:
-        pos = _position_error(site["lat_deg"], site["lon_deg"], geo_lat, geo_lon, site.get("height_m") or 0.0)
-    ref = reference_azimuth(reference, site)
-    if ref is not None:
-        az = azimuth_error_arcsec(ref[1] + tt, geo_az)
-    return pos, az
 
 
 # --------------------------------------------------------------------------- the fix table
@@ -241,63 +194,6 @@ def fix_table(session: Session, records: list[dict], lines: dict | None = None) 
 
 
 # ----------------------------------------------------------------------------- the scoring
-@dataclass
-class Scorer:
-    """What fixes are compared with: truth (twin) or the surveyed reference."""
-
-    kind: str
-    site_geo: tuple[float, float, float] | None      # lat, lon, h (deg, deg, m)
-    site_astro: tuple[float, float] | None           # plumb line (deg)
-    az0: tuple[float, float] | None                  # (astronomic, geodetic) azimuth of X_B at table 0
-
-    @classmethod
-    def for_session(cls, session: Session) -> "Scorer":
-        t = session.truth
-        if t:
-            s = t["site"]
-            return cls("truth", (s["lat_deg"], s["lon_deg"], s["height_m"]),
-                       (t["astronomic"]["lat_deg"], t["astronomic"]["lon_deg"]),
-                       (t["azimuth_deg"], t["azimuth_geodetic_deg"]))
-        site = session.site
-        geo = None if not site else (site["lat_deg"], site["lon_deg"], site.get("height_m") or 0.0)
-        astro = None if not site else reference_astronomic(site)
-        return cls("reference", geo, astro, reference_azimuth(session.reference, site))
-
-    def per_fix(self, tab: FixTable, lat, lon, az, glat, glon, gaz) -> dict[str, np.ndarray]:
-        """Errors of fixes (deg arrays; astronomic and geodetic): position m, azimuth arcsec."""
-        nan = np.full(len(tab), np.nan)
-        out = {"astronomic_position_m": nan, "geodetic_position_m": nan, "astronomic_azimuth_arcsec": nan,
-               "geodetic_azimuth_arcsec": nan}
-        if self.site_geo is not None:
-            h = self.site_geo[2]
-            out["geodetic_position_m"] = _position_error(self.site_geo[0], self.site_geo[1], glat, glon, h)
-            out["astronomic_position_m"] = _position_error(self.site_astro[0], self.site_astro[1], lat, lon, h)
-        if self.kind == "truth":
-            out["astronomic_azimuth_arcsec"] = azimuth_error_arcsec(tab.truth_az, az)
-            out["geodetic_azimuth_arcsec"] = azimuth_error_arcsec(tab.truth_gaz, gaz)
-        elif self.az0 is not None:
-            tt = np.where(np.isfinite(tab.turntable), tab.turntable, tab.position)
-            out["astronomic_azimuth_arcsec"] = azimuth_error_arcsec(self.az0[0] + tt, az)
-            out["geodetic_azimuth_arcsec"] = azimuth_error_arcsec(self.az0[1] + tt, gaz)
-        return out
-
-    def combined(self, comb) -> dict:
-        """Errors of the combined estimate (position m, azimuth of X_B at table 0 arcsec)."""
-        out = {}
-        if self.site_geo is not None:
-            h = self.site_geo[2]
-            out["geodetic_position_m"] = float(position_error_m(self.site_geo[0], self.site_geo[1],
-                                                                comb.geodetic["lat_deg"], comb.geodetic["lon_deg"], h))
-            out["astronomic_position_m"] = float(position_error_m(self.site_astro[0], self.site_astro[1],
-                                                                  comb.lat_deg, comb.lon_deg, h))
-        if self.az0 is not None:
-            out["astronomic_azimuth0_arcsec"] = float(azimuth_error_arcsec(self.az0[0], comb.azimuth0_deg))
-            out["geodetic_azimuth0_arcsec"] = float(azimuth_error_arcsec(self.az0[1], comb.geodetic["azimuth0_deg"]))
-            out["geodetic_azimuth0_signed_arcsec"] = float(signed_angle_deg(comb.geodetic["azimuth0_deg"], self.az0[1])
-                                                           * 3600.0)
-        return out
-
-
 def _stats(errs: dict[str, np.ndarray], mask: np.ndarray) -> dict:
     """Eq. 15 (M, MS) of every error kind over the fixes in ``mask``."""
     out = {}
@@ -636,13 +532,17 @@ def write_summary(session_folder, fixes_path=None, dest=None) -> dict:
 
 # ------------------------------------------------------------------------- live statistics
 class RunningStats:
-    """Live figures of a running session against the surveyed reference: the current fix,
-    running eq. 15 of per-fix errors, the combined estimate (recomputed every ``combine_every``
-    fixes) and the status of every device."""
+    """Live figures of a running session: the current fix, running eq. 15 of per-fix errors,
+    the combined estimate (recomputed every ``combine_every`` fixes) and the status of every
+    device. The errors are the summary's (:class:`hil.score.Scorer`, ``scorer``; default: the
+    surveyed reference of ``site`` and ``reference``): against the twin's truth on a twin
+    session, and ``label`` says which."""
 
     def __init__(self, site: dict | None, reference: dict | None, devices: list[str] | None = None,
-                 combine_every: int = 10):
+                 combine_every: int = 10, scorer: Scorer | None = None):
         self.site, self.reference = site, reference
+        self.scorer = scorer or Scorer.for_run(site, reference)
+        self.label = self.scorer.label
         self.combine_every = combine_every
         self.done = 0
         self.solved = 0
@@ -659,7 +559,7 @@ class RunningStats:
         self.lateness: list[float] = []
 
     def update(self, line: dict, fix) -> dict:
-        """Take one sample; returns its errors against the reference {position_m, azimuth_arcsec}."""
+        """Take one sample; returns its errors {position_m, azimuth_arcsec} (:meth:`Scorer.one`)."""
         self.done += 1
         self.last_line, self.last_fix = line, fix
         self.lateness.append(float(line.get("lateness_ms") or 0.0))
@@ -670,14 +570,11 @@ class RunningStats:
             elif "warning" not in e:
                 self.device_errors[dev] += 1
                 self.device_last_error[dev] = e
-        row = {"position_m": float("nan"), "azimuth_arcsec": float("nan")}
+        row = self.scorer.one(fix.geodetic if fix.ok else None, line)
         if fix.ok:
             self.solved += 1
             tt = line.get("turntable_deg")
             tt = float(line.get("plan_turntable_deg") or 0.0) if tt is None else float(tt)
-            g = fix.geodetic
-            p, a = reference_errors(g["lat_deg"], g["lon_deg"], g["azimuth_deg"], tt, self.site, self.reference)
-            row = {"position_m": float(p), "azimuth_arcsec": float(a)}
             self.pos.append(row["position_m"])
             self.az.append(row["azimuth_arcsec"])
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
@@ -691,11 +588,10 @@ class RunningStats:
         a = np.array(self._astro, float)
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
-        g = comb.geodetic
-        p, _ = reference_errors(g["lat_deg"], g["lon_deg"], 0.0, 0.0, self.site, None)
-        ref = reference_azimuth(self.reference, self.site)
-        az = float(azimuth_error_arcsec(ref[1], g["azimuth0_deg"])) if ref is not None else float("nan")
-        self.combined = {"position_m": float(p), "azimuth_arcsec": az, "bias_arcsec": comb.bias_arcsec,
+        err = self.scorer.combined(comb)
+        self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
+                         "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
+                         "bias_arcsec": comb.bias_arcsec,
                          "positions": len(comb.positions)}
 
     def running(self) -> dict:

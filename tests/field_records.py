@@ -20,7 +20,8 @@ import time
 from pathlib import Path
 
 from field.recording import SCALARS, read_recording, recording_files, scalar_values
-from field.summary import read_fixes, reference_errors
+from field.summary import read_fixes
+from hil.score import Scorer
 from hil.session import Session
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -29,8 +30,10 @@ CLI = "import sys; from hil.cli.field_app import field_app; field_app(sys.argv[1
 
 def folder_values(folder) -> dict[str, dict[int, float]]:
     """The scalar entities of field.recording, recomputed from the session folder's own files:
-    samples.jsonl, fixes.jsonl and session.json (errors against the reference)."""
+    samples.jsonl, fixes.jsonl and session.json (errors as the summary scores them: against the
+    twin's truth on a twin session, else the surveyed reference)."""
     session = Session(folder)
+    scorer = Scorer.for_session(session)
     lines = {json.loads(t)["sample"]: json.loads(t) for t in (Path(folder) / "samples.jsonl").read_text().splitlines()}
     out: dict[str, dict[int, float]] = {e: {} for e in SCALARS}
     for rec in read_fixes(Path(folder) / "fixes.jsonl"):
@@ -39,10 +42,7 @@ def folder_values(folder) -> dict[str, dict[int, float]]:
         line = lines[rec["sample"]]
         row = {}
         if rec["ok"]:
-            g = rec["geodetic"]
-            tt = line["turntable_deg"] if line["turntable_deg"] is not None else line["plan_turntable_deg"]
-            p, a = reference_errors(g["lat_deg"], g["lon_deg"], g["azimuth_deg"], tt, session.site, session.reference)
-            row = {"position_m": float(p), "azimuth_arcsec": float(a)}
+            row = scorer.one(rec["geodetic"], line)
         for ent, v in scalar_values(line, rec, row).items():
             out[ent][rec["sample"]] = v
     return out

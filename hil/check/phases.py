@@ -510,19 +510,21 @@ def phase_sync(ctx: PhaseContext) -> None:
 
 
 def phase_fix(ctx: PhaseContext) -> None:
-    """End-to-end: sample the head and solve with the device file (hil.solve.Solver)."""
+    """End-to-end: sample the head and solve with the device file (hil.resolve.Resolver, every
+    sample lost-in-space: no prior; a fix that is not solved gives the device errors first)."""
     from hil.capture import take_sample
+    from hil.resolve import Resolver
     from hil.solve import Solver
 
     o, devs = ctx.options, ctx.devices
-    solver = Solver(ctx.device)
+    resolver = Resolver(Solver(ctx.device), track=False)
     fixes, reasons = [], []
     for k in range(o.fix_samples):
         line, frames, _ = take_sample(devs, k, frame_timeout_s=o.frame_timeout_s)
-        fix = solver.solve(frames, line["utc"], line["tilt_deg"], line["met"], sample=k)
+        fix = resolver.solve(line, frames)
         fixes.append(fix)
         if not fix.ok:
-            reasons.append(f"sample {k}: {fix.reason}" + (f" ({'; '.join(line['errors'])})" if line.get("errors") else ""))
+            reasons.append(f"sample {k}: {fix.reason}")
         if k + 1 < o.fix_samples:
             devs.clock.sleep(1.0)
     ok = [f for f in fixes if f.ok]

@@ -34,7 +34,7 @@ def run_demo(out_dir, samples: int, console, out) -> dict:
     """Capture, solve, score; print as it goes. Returns the score summary."""
     from rich.progress import Progress
 
-    from hil.batch import solve_session
+    from hil.resolve import solve_session
     from hil.score import format_summary, score_fixes
 
     out_dir = Path(out_dir)

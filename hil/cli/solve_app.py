@@ -27,7 +27,7 @@ def solve(
     refraction: str = typer.Option("refco", "--refraction", help="Refraction model: refco (ERFA) or bennett."),
 ):
     """Solve every sample of a session: latitude, longitude and azimuth per sample (fix records)."""
-    from hil.batch import solve_session
+    from hil.resolve import solve_session
     from hil.device import load_device
     from hil.session import Session
     from hil.dov import load_deflection

@@ -154,16 +154,16 @@ def test_calibrated_device_solves_with_hil_solve(acceptance):
     to 5" (the sample's tilt is a mean of 10 readings: ~1.1" per axis); with the nominal device
     the same sample is off by arcminutes (mounts 3-6' and a 27" bias) or, as on this sample, its
     three fields do not fit one sky and its stars are not identified (never a fix near the truth)."""
-    from hil.batch import solve_sample
+    from hil.resolve import Resolver, solve_recorded
     from hil.solve import Solver
 
     session = Session(acceptance["folder"])
     sample = list(session.samples())[20]
     truth = session.truth
-    fix = solve_sample(Solver(load_device(acceptance["device_path"])), session, sample, None)
+    fix = solve_recorded(Resolver(Solver(load_device(acceptance["device_path"])), track=False), session, sample)[2]
     assert fix.ok and fix.residual_rms_arcsec < 2.5
     assert abs(fix.lat_deg - truth["astronomic"]["lat_deg"]) * 3600 < 5.0
-    nominal_fix = solve_sample(Solver(acceptance["nominal"]), session, sample, None)
+    nominal_fix = solve_recorded(Resolver(Solver(acceptance["nominal"]), track=False), session, sample)[2]
     if nominal_fix.ok:
         assert abs(nominal_fix.lat_deg - truth["astronomic"]["lat_deg"]) * 3600 > 30.0
     else:

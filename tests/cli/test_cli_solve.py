@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from hil.batch import solve_session
+from hil.resolve import solve_session
 from hil.budget import load_budget
 from hil.cli import app
 from hil.cli.capture_app import capture_twin_session

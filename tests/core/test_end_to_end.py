@@ -1,7 +1,7 @@
 """Frames from an independent sky (Skyfield, tests/skyref.py) solved by the suite end to end.
 
 The acceptance of the measurement core: at random sites, times, azimuths and tilts up to 1.5 deg,
-written as session folders and solved through :func:`hil.batch.solve_session` (what ``hil solve``
+written as session folders and solved through :func:`hil.resolve.solve_session` (what ``hil solve``
 runs), without the site (lost-in-space, then tracking):
 
 - bright frames, no atmosphere: mean astronomic position error <= 3 m, azimuth <= 0.15";
@@ -21,7 +21,7 @@ import math
 import numpy as np
 import pytest
 
-from hil.batch import solve_session
+from hil.resolve import solve_session
 from hil.device import nominal_device
 from hil.metrics import azimuth_error_arcsec, position_error_m
 from skyref import Scene, render_scene, write_scene_session

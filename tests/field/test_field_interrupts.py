@@ -24,6 +24,7 @@ from field.runner import RunConfig, field_twin, run_twin_session
 from field_records import check_records, check_summary, start_realtime, wait_lines
 from hil.dov import ConstantDeflection
 from hil.errors import EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_TERMINATED
+from hil.resolve import Resolver
 from hil.session import JsonLines
 from hil.solve import Solver
 
@@ -82,7 +83,7 @@ def _signal_self(sig=signal.SIGINT, times=1):
 POINTS = {
     # (module or class, attribute): where in a sample's handling the signal lands
     "acquisition": (runner, "read_devices"),
-    "solve": (runner, "solve_line"),
+    "solve": (Resolver, "solve"),
     "frame write": (runner, "write_png"),
     "fix write": (JsonLines, "write"),
     "recording": (Recorder, "log_sample"),

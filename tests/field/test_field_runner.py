@@ -27,6 +27,7 @@ from hil.device import nominal_device, save_device
 from hil.errors import SessionError
 from hil.metrics import position_error_m
 from hil.session import Session, read_frame
+from calibration.session_data import tilt_weight
 from mocks.twin import Faults
 
 ARCSEC = math.pi / 648000.0
@@ -202,8 +203,8 @@ def test_session_folder_and_combined_estimate(session):
     assert [x["sample"] for x in lines] == list(range(40)) == [f["sample"] for f in fixes]
     assert [x["plan_turntable_deg"] for x in lines] == [0.0] * 10 + [90.0] * 10 + [180.0] * 10 + [270.0] * 10
     assert all(abs(((x["turntable_deg"] - x["plan_turntable_deg"] + 180) % 360) - 180) < 0.01 for x in lines)
-    assert all(x["tilt_n"] == 10 for x in lines) and fixes[0]["mode"] == "lost-in-space"
-    assert all(f["mode"] == "tracking" for f in fixes[1:])
+    # the first sample is tracked from the site and reference azimuth of session.json (hil.resolve)
+    assert all(x["tilt_n"] == 10 for x in lines) and all(f["mode"] == "tracking" for f in fixes)
     # the recording holds every sample, each scalar equal to the one recomputed from the files,
     # and the frames of every 20th sample (--frames-every 20); the summary counts the same
     held = check_records(out)
@@ -224,6 +225,14 @@ def test_session_folder_and_combined_estimate(session):
     assert s["per_fix"]["overall"]["fixes"] == 40 and set(s["per_fix"]["positions"]) == {"0", "90", "180", "270"}
     text = (out / "summary.txt").read_text()
     assert "combined estimate" in text and f"{c['errors']['geodetic_position_m']:.1f} m" in text
+
+
+def test_a_field_session_is_weighted_by_its_tilt_n_in_the_calibration(session):
+    """The calibration weights each sample's inclinometer rows by the readings averaged into its
+    tilt (calibration.session_data.tilt_weight): a field session's are the runner's 10."""
+    out, _ = session
+    lines = list(Session(out).samples())
+    assert len(lines) == 40 and [tilt_weight(ln) for ln in lines] == [10] * 40
 
 
 def test_report_rebuilds_the_same_summary(session, tmp_path):
