@@ -437,3 +437,29 @@ def test_command_line_refuses_bad_input_with_exit_code_2(tmp_path, args, message
     r = CliRunner().invoke(field_app, ["run", "--out", str(tmp_path / "x"), "--no-live", *args])
     assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
     assert not (tmp_path / "x" / "samples.jsonl").exists()
+
+
+def test_the_live_view_scores_with_the_summarys_scorer():
+    """RunningStats (the live view and the recording's error scalars) scores each fix with the
+    summary's hil.score.Scorer: on a twin session against the truth, and says so."""
+    from hil.score import Scorer
+    from hil.solve import Fix
+
+    site = {"lat_deg": 43.8, "lon_deg": 125.4, "height_m": 200.0, "dov_arcsec": [3.0, -2.0]}
+    ref = {"azimuth_deg": 64.0, "kind": "geodetic"}
+    truth = {"site": {"lat_deg": 43.8004, "lon_deg": 125.3997, "height_m": 201.0},
+             "astronomic": {"lat_deg": 43.8012, "lon_deg": 125.3990}, "azimuth_deg": 64.0011,
+             "azimuth_geodetic_deg": 64.0004}
+    geo = {"lat_deg": 43.80045, "lon_deg": 125.39975, "azimuth_deg": 154.0009}
+    line = {"sample": 7, "turntable_deg": 90.0003, "plan_turntable_deg": 90.0,
+            "truth": {"azimuth_deg": 154.0015, "azimuth_geodetic_deg": 154.0008}}
+    fix = Fix(ok=True, sample=7, lat_deg=43.8, lon_deg=125.4, azimuth_deg=154.0, geodetic=geo)
+    scorer = Scorer.for_run(site, ref, truth)
+    stats = RunningStats(site, ref, scorer=scorer)
+    assert stats.update(line, fix) == scorer.one(geo, line) and stats.label == "against the twin's truth"
+    from rich.console import Console
+
+    con = Console(record=True, width=140)
+    con.print(render(stats))
+    assert "against the twin's truth" in con.export_text()
+    assert RunningStats(site, ref).label == "against the surveyed reference"
