@@ -69,6 +69,7 @@ from hil.session import (DEVICE_TOML, FRAMES, PNG_MODES, SAMPLES, SESSION_JSON, 
                          dumps_line, read_regular, write_atomic, write_json_atomic, write_png)
 from hil.resolve import Resolver, site_solver, solve_recorded
 from hil.score import Scorer
+from field.summary import lateness_stats, lost_reason
 from hil.solve import Fix, Solver
 from hil.units import ARCSEC
 
@@ -284,15 +285,6 @@ class RunResult:
         if self.interrupted:
             return EXIT_TERMINATED if self.signal == "SIGTERM" else EXIT_INTERRUPTED
         return EXIT_OK
-
-
-def lateness_stats(values) -> dict:
-    """p50, p99 and max (ms) of trigger lateness values, and how many."""
-    lat = np.asarray([v for v in values if v is not None], float)
-    if lat.size == 0:
-        return {"p50_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"), "n": 0}
-    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-            "max_ms": float(lat.max()), "n": int(lat.size)}
 
 
 # ----------------------------------------------------------------------------- preflight
@@ -607,7 +599,7 @@ class RecordWriter(threading.Thread):
         if job.fix.ok:
             r.solved += 1
         else:
-            r.lost[_lost_reason(job.fix.reason)] += 1
+            r.lost[lost_reason(job.fix.reason)] += 1
         if self.recorder is not None:
             try:
                 self.recorder.log_sample(line, frames, job.fix, job.row)
@@ -1132,16 +1124,6 @@ def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
                 result.faults.append(f"summary: {exc}")
     if result.summary is not None:
         result.summary["run"] = result.as_dict()
-
-
-def _lost_reason(reason: str) -> str:
-    """A short category of why a sample was not solved: the first device named in it, else the
-    solver's reason up to its first detail."""
-    head = reason.split(";", 1)[0].strip()
-    dev = head.split(":", 1)[0].strip()
-    if ":" in head and (dev in ("inclinometer", "met", "turntable") or dev.startswith("camera ")):
-        return f"{dev} failed"
-    return head.split("(", 1)[0].strip()[:80] or "unknown"
 
 
 # ------------------------------------------------------------------------------ front doors

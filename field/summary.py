@@ -273,9 +273,27 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     return out, tab, {"per_fix": raw, "corrected": corrected}
 
 
+def lateness_stats(values) -> dict:
+    """p50, p99 and max (ms) of trigger lateness values, and how many."""
+    lat = np.asarray([v for v in values if v is not None], float)
+    if lat.size == 0:
+        return {"p50_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"), "n": 0}
+    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
+            "max_ms": float(lat.max()), "n": int(lat.size)}
+
+
+def lost_reason(reason: str) -> str:
+    """A short category of why a sample was not solved: the first device named in it, else the
+    solver's reason up to its first detail."""
+    head = reason.split(";", 1)[0].strip()
+    dev = head.split(":", 1)[0].strip()
+    if ":" in head and (dev in ("inclinometer", "met", "turntable") or dev.startswith("camera ")):
+        return f"{dev} failed"
+    return head.split("(", 1)[0].strip()[:80] or "unknown"
+
+
 def _lateness(samples) -> dict:
-    """p50 / p99 / max (ms) of the recorded lines' ``lateness_ms`` (field.runner.lateness_stats)."""
-    from field.runner import lateness_stats
+    """p50 / p99 / max (ms) of the recorded lines' ``lateness_ms`` (:func:`lateness_stats`)."""
 
     return lateness_stats([s.raw.get("lateness_ms") for s in samples if _finite(s.raw.get("lateness_ms"))])
 
@@ -335,9 +353,8 @@ def _device_bias(session: Session) -> tuple[float, float]:
 
 def _lost(tab: FixTable) -> dict:
     """Unsolved fixes by reason (the first device that failed, else the solver's reason)."""
-    from field.runner import _lost_reason
 
-    reasons = Counter(_lost_reason(r) for r, ok in zip(tab.reason, tab.ok) if not ok)
+    reasons = Counter(lost_reason(r) for r, ok in zip(tab.reason, tab.ok) if not ok)
     return {"total": int((~tab.ok).sum()), "by_reason": dict(reasons)}
 
 
