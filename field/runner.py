@@ -941,70 +941,157 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                       first=first, t_start=None if state is None else state.t_start)
     records = RecordWriter(writer, fixes, recorder, result, config.reserve_bytes, stop, disk_usage, png)
     records.timeout_s = config.writer_timeout_s
-    requests = StopRequests(stop, view.notice)
-    old_switch = sys.getswitchinterval()
-    t0 = time.perf_counter()
-    quick = True  # an exception escaping (a third Ctrl-C): end at once, like a kill
-    with requests:  # until the summary is written: a Ctrl-C while finishing must not lose it
+    run = FieldSession(config=config, result=result, acquisition=acq, queue=q, records=records, writer=writer,
+                       fixes=fixes, recorder=recorder,
+                       resolver=Resolver(solver, site=site, reference=reference), stats=stats, view=view,
+                       requests=StopRequests(stop, view.notice), stop=stop, on_sample=on_sample)
+    with run.requests:  # until the summary is written: a Ctrl-C while finishing must not lose it
         view.start(first + len(angles), plan)
-        try:
-            sys.setswitchinterval(0.001)  # the acquisition thread wakes on time even while others compute
-            records.start()
-            if state is not None:
-                _solve_unsolved(state.unsolved, session, Resolver(solver, site=site, reference=reference), records,
-                                stats, requests)
-            acq.start()
-            _process(q, acq, records, Resolver(solver, site=site, reference=reference), stats, view, result, on_sample,
-                     requests)
-            quick = False
-        finally:
-            sys.setswitchinterval(old_switch)
-            stop.set()
-            _finish(acq, records, writer, fixes, recorder, result, config, requests, t0, quick)
-            view.stop()
+        run.take(state.unsolved if state is not None else (), session if state is not None else None)
         _write_results(writer, result, summ)
     return result
 
 
-def _process(q, acq, records, resolver, stats, view, result, on_sample, requests) -> None:
-    """The session loop (main thread): every sample acquisition queues is solved (unless a
-    second stop request came) and handed to the writer, until acquisition has ended and its
-    queue is empty. Stop requests are only read here, between samples."""
-    gave_up_at = None
-    while True:
+class FieldSession:
+    """One field session being taken, its state by name (:func:`run_session` builds it).
+
+    acquisition: the :class:`Acquisition` thread, handing samples over through ``queue``;
+    records: the :class:`RecordWriter` thread, writing to ``writer`` (the session folder),
+    ``fixes`` (fixes.jsonl) and ``recorder`` (the recording, or None), which :meth:`_finish`
+    closes; resolver: the solving state (:class:`hil.resolve.Resolver`); stats: the
+    live figures (:class:`field.summary.RunningStats`) shown by ``view``; requests: Ctrl-C and
+    SIGTERM (:class:`StopRequests`), ``stop`` the event that ends acquisition; result: what
+    the run did (:class:`RunResult`); on_sample(result, line, fix) after every sample."""
+
+    def __init__(self, *, config: RunConfig, result: RunResult, acquisition: Acquisition, queue: "queue.Queue",
+                 records: RecordWriter, writer: SessionWriter, fixes: JsonLines, recorder, resolver: Resolver, stats,
+                 view, requests: StopRequests, stop: threading.Event, on_sample: Callable | None = None):
+        self.config, self.result = config, result
+        self.acquisition, self.queue, self.records = acquisition, queue, records
+        self.writer, self.fixes, self.recorder = writer, fixes, recorder
+        self.resolver, self.stats, self.view = resolver, stats, view
+        self.requests, self.stop, self.on_sample = requests, stop, on_sample
+
+    def take(self, unsolved=(), session: Session | None = None) -> None:
+        """Start the writer, solve a resumed session's ``unsolved`` recorded samples, then take
+        and solve the new ones until acquisition ends; always end the threads and records
+        (:meth:`_finish`)."""
+        old_switch = sys.getswitchinterval()
+        t0 = time.perf_counter()
+        quick = True  # an exception escaping (a third Ctrl-C): end at once, like a kill
         try:
-            item = q.get(timeout=0.25)
-        except queue.Empty:
-            if not acq.is_alive() and q.empty():
-                return
-            if requests.count >= 2:  # stop at once: wait for the device call in progress at most 2 s
-                gave_up_at = gave_up_at or time.monotonic()
-                if time.monotonic() - gave_up_at > 2.0:
-                    acq.consumer_gone.set()
-                    if acq.busy_with is not None:
-                        result.notes.append(f"sample {acq.busy_with} was being taken when the run was stopped twice: "
-                                            "not taken")
-                    return
-            continue
-        if item is _END:
-            return
-        result.taken += 1
-        line = item.line
-        if records.error:
-            fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"), reason="not solved: not recorded")
-        elif requests.count >= 2:
-            fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                      reason=f"not solved: the run was stopped twice ({requests.signal}); 'hil field replay' solves it")
-        else:
-            fix = resolver.solve(line, item.frames)
-        row = stats.update(line, fix)
-        _hand_over(records, _Job(line, item.frames, fix, row), result, records.timeout_s)
-        view.update(stats)
-        if on_sample is not None:
+            sys.setswitchinterval(0.001)  # the acquisition thread wakes on time even while others compute
+            self.records.start()
+            if unsolved:
+                self._solve_unsolved(unsolved, session)
+            self.acquisition.start()
+            self._process()
+            quick = False
+        finally:
+            sys.setswitchinterval(old_switch)
+            self.stop.set()
+            self._finish(t0, quick)
+            self.view.stop()
+
+    def _process(self) -> None:
+        """The session loop (main thread): every sample acquisition queues is solved (unless a
+        second stop request came) and handed to the writer, until acquisition has ended and its
+        queue is empty. Stop requests are only read here, between samples."""
+        q, acq, records, result, requests = self.queue, self.acquisition, self.records, self.result, self.requests
+        gave_up_at = None
+        while True:
             try:
-                on_sample(result, line, fix)
-            except KeyboardInterrupt:
-                requests.request("SIGINT")
+                item = q.get(timeout=0.25)
+            except queue.Empty:
+                if not acq.is_alive() and q.empty():
+                    return
+                if requests.count >= 2:  # stop at once: wait for the device call in progress at most 2 s
+                    gave_up_at = gave_up_at or time.monotonic()
+                    if time.monotonic() - gave_up_at > 2.0:
+                        acq.consumer_gone.set()
+                        if acq.busy_with is not None:
+                            result.notes.append(f"sample {acq.busy_with} was being taken when the run was stopped "
+                                                "twice: not taken")
+                        return
+                continue
+            if item is _END:
+                return
+            result.taken += 1
+            line = item.line
+            if records.error:
+                fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"), reason="not solved: not recorded")
+            elif requests.count >= 2:
+                fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
+                          reason=f"not solved: the run was stopped twice ({requests.signal}); 'hil field replay' "
+                                 "solves it")
+            else:
+                fix = self.resolver.solve(line, item.frames)
+            row = self.stats.update(line, fix)
+            _hand_over(records, _Job(line, item.frames, fix, row), result, records.timeout_s)
+            self.view.update(self.stats)
+            if self.on_sample is not None:
+                try:
+                    self.on_sample(result, line, fix)
+                except KeyboardInterrupt:
+                    requests.request("SIGINT")
+
+    def _solve_unsolved(self, samples, session: Session) -> None:
+        """A resumed session's recorded samples without a fix record: solved from their files
+        (a resolver of their own, as the first samples of the session) and given to the writer
+        as fix records (and to the recording) before the new samples."""
+        resolver = Resolver(self.resolver.solver, site=self.resolver.site, reference=self.resolver.reference)
+        for sample in samples:
+            if self.requests.count:
+                return
+            line, frames, fix = solve_recorded(resolver, session, sample)
+            # scored as the live samples are: with the line's truth (which solving never sees)
+            row = self.stats.update(line if sample.truth is None else dict(line, truth=sample.truth), fix)
+            _hand_over(self.records, _Job(line, frames, fix, row, recorded=True), self.result, self.records.timeout_s)
+
+    def _finish(self, t0: float, quick: bool = False) -> None:
+        """End a run: wait (bounded; ``quick``: a second at most) for acquisition and the writer,
+        close the records, and put down in ``result`` why it stopped. Nothing here waits without
+        a limit."""
+        acq, records, result, config, requests = self.acquisition, self.records, self.result, self.config, self.requests
+        writer, fixes, recorder = self.writer, self.fixes, self.recorder
+        acq.consumer_gone.set()
+        acq.join(timeout=1.0 if quick else config.move_timeout_s + config.frame_timeout_s + 5.0)
+        hung = records.stuck
+        wait = 1.0 if quick or hung else config.writer_timeout_s
+        try:
+            records.jobs.put(_END, timeout=wait)
+        except queue.Full:
+            hung = True
+        records.join(timeout=wait)
+        hung = hung or records.is_alive()
+        result.elapsed_s = time.perf_counter() - t0
+        result.reconnects = acq.reconnects
+        result.interrupted, result.signal = requests.count > 0, requests.signal
+        if hung:
+            result.faults.append(f"the writer did not finish within {config.writer_timeout_s:.0f} s (a disk that hangs?): "
+                                 "the samples in flight are not recorded")
+        if records.error:
+            result.faults.append(records.error)
+        if acq.error is not None:
+            result.faults.append(f"acquisition failed: {type(acq.error).__name__}: {acq.error}")
+        if result.faults:
+            result.stopped = result.faults[0]
+        elif requests.signal:
+            result.stopped = "interrupted (Ctrl-C, SIGINT)" if requests.signal == "SIGINT" else "terminated (SIGTERM)"
+        if hung:
+            return  # closing files on a disk that hangs would hang too
+        for what, close in (("samples.jsonl", writer.close), ("fixes.jsonl", fixes.close)):
+            try:
+                close()
+            except OSError as exc:
+                result.faults.append(f"{what}: {exc}")
+        if recorder is not None:
+            try:
+                if result.stopped:
+                    recorder.log_text(None, "WARN" if not result.faults else "ERROR", f"session stopped: {result.stopped}")
+                recorder.close()
+            except Exception as exc:  # noqa: BLE001 -- the records are written; the recording's end is not
+                result.faults.append(f"recording: could not be closed ({type(exc).__name__}: {exc})")
 
 
 def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: float) -> None:
@@ -1022,61 +1109,6 @@ def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: f
                 records.stop.set()
     result.not_recorded["writer stuck"] += 1
     result.not_recorded_samples.append(int(job.line["sample"]))
-
-
-def _solve_unsolved(samples, session, resolver, records, stats, requests) -> None:
-    """A resumed session's recorded samples without a fix record: solved from their files and
-    given to the writer as fix records (and to the recording) before the new samples."""
-    for sample in samples:
-        if requests.count:
-            return
-        line, frames, fix = solve_recorded(resolver, session, sample)
-        row = stats.update(line, fix)
-        _hand_over(records, _Job(line, frames, fix, row, recorded=True), records.result, records.timeout_s)
-
-
-def _finish(acq, records, writer, fixes, recorder, result, config, requests, t0, quick=False) -> None:
-    """End a run: wait (bounded; ``quick``: a second at most) for acquisition and the writer,
-    close the records, and put down in ``result`` why it stopped. Nothing here waits without
-    a limit."""
-    acq.consumer_gone.set()
-    acq.join(timeout=1.0 if quick else config.move_timeout_s + config.frame_timeout_s + 5.0)
-    hung = records.stuck
-    wait = 1.0 if quick or hung else config.writer_timeout_s
-    try:
-        records.jobs.put(_END, timeout=wait)
-    except queue.Full:
-        hung = True
-    records.join(timeout=wait)
-    hung = hung or records.is_alive()
-    result.elapsed_s = time.perf_counter() - t0
-    result.reconnects = acq.reconnects
-    result.interrupted, result.signal = requests.count > 0, requests.signal
-    if hung:
-        result.faults.append(f"the writer did not finish within {config.writer_timeout_s:.0f} s (a disk that hangs?): "
-                             "the samples in flight are not recorded")
-    if records.error:
-        result.faults.append(records.error)
-    if acq.error is not None:
-        result.faults.append(f"acquisition failed: {type(acq.error).__name__}: {acq.error}")
-    if result.faults:
-        result.stopped = result.faults[0]
-    elif requests.signal:
-        result.stopped = "interrupted (Ctrl-C, SIGINT)" if requests.signal == "SIGINT" else "terminated (SIGTERM)"
-    if hung:
-        return  # closing files on a disk that hangs would hang too
-    for what, close in (("samples.jsonl", writer.close), ("fixes.jsonl", fixes.close)):
-        try:
-            close()
-        except OSError as exc:
-            result.faults.append(f"{what}: {exc}")
-    if recorder is not None:
-        try:
-            if result.stopped:
-                recorder.log_text(None, "WARN" if not result.faults else "ERROR", f"session stopped: {result.stopped}")
-            recorder.close()
-        except Exception as exc:  # noqa: BLE001 -- the records are written; the recording's end is not
-            result.faults.append(f"recording: could not be closed ({type(exc).__name__}: {exc})")
 
 
 def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
