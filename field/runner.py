@@ -2,8 +2,9 @@
 
 :func:`run_session` takes samples from a :class:`drivers.base.DeviceSet` (the digital twin or
 the real head) at ``rate_hz`` following a plan (:mod:`field.plans`), solves each one as it
-arrives (lost-in-space for the first, tracking from the last good fix after), and records
-everything while it runs:
+arrives (:class:`hil.resolve.Resolver`, as ``hil solve`` and ``hil field replay`` do: the first
+from the site's prior, tracking from the last good fix after), and records everything while it
+runs:
 
 * the session folder of docs/formats.md (``session.json``, ``samples.jsonl``, ``frames/``) through
   :class:`hil.session.SessionWriter` -- every line is on disk (fsync) when it is appended, after
