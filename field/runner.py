@@ -1041,6 +1041,7 @@ class FieldSession:
         (a resolver of their own, as the first samples of the session) and given to the writer
         as fix records (and to the recording) before the new samples."""
         resolver = Resolver(self.resolver.solver, site=self.resolver.site, reference=self.resolver.reference)
+        _track_from_records(resolver, session.folder / FIXES, samples[0].sample)
         for sample in samples:
             if self.requests.count:
                 return
@@ -1093,6 +1094,22 @@ class FieldSession:
                 recorder.close()
             except Exception as exc:  # noqa: BLE001 -- the records are written; the recording's end is not
                 result.faults.append(f"recording: could not be closed ({type(exc).__name__}: {exc})")
+
+
+def _track_from_records(resolver: Resolver, fixes_path: Path, before: int) -> None:
+    """Set ``resolver`` to track from the last good fix record before sample ``before``, as the
+    run that recorded it did: a sample solved again on resume (e.g. one the recording lacks)
+    then gets the prior it had live, and so the same fix."""
+    from field.summary import read_fix_records
+
+    if not fixes_path.exists():
+        return
+    good = [r for _, r in read_fix_records(fixes_path)[0] if r.get("ok") and (r.get("sample") or 0) < before]
+    if good:
+        r = max(good, key=lambda x: x["sample"])
+        a = r["astronomic"]
+        resolver.update(Fix(ok=True, sample=r["sample"], lat_deg=a["lat_deg"], lon_deg=a["lon_deg"],
+                            azimuth_deg=a["azimuth_deg"]), r.get("turntable_deg"), r.get("plan_turntable_deg"))
 
 
 def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: float) -> None:
