@@ -2,8 +2,9 @@
 
 :func:`run_session` takes samples from a :class:`drivers.base.DeviceSet` (the digital twin or
 the real head) at ``rate_hz`` following a plan (:mod:`field.plans`), solves each one as it
-arrives (lost-in-space for the first, tracking from the last good fix after), and records
-everything while it runs:
+arrives (:class:`hil.resolve.Resolver`, as ``hil solve`` and ``hil field replay`` do: the first
+from the site's prior, tracking from the last good fix after), and records everything while it
+runs:
 
 * the session folder of docs/formats.md (``session.json``, ``samples.jsonl``, ``frames/``) through
   :class:`hil.session.SessionWriter` -- every line is on disk (fsync) when it is appended, after
@@ -63,13 +64,14 @@ import numpy as np
 from drivers.base import DeviceError, DeviceSet
 from hil.capture import call_device, read_devices
 from hil.device import Device
-from hil.dov import ConstantDeflection
 from field.recording import RECORDING, recording_files
-from hil.batch import cameras_warning
 from hil.errors import HilError, SessionError, WriteError
 from hil.session import (DEVICE_TOML, FRAMES, PNG_MODES, SAMPLES, SESSION_JSON, JsonLines, Session, SessionWriter,
-                         dumps_line, frame_time_problems, read_regular, write_atomic, write_json_atomic, write_png)
-from hil.solve import Fix, Prior, Solver
+                         dumps_line, read_regular, write_atomic, write_json_atomic, write_png)
+from hil.resolve import Resolver, site_solver, solve_recorded
+from hil.score import Scorer
+from field.summary import lateness_stats, lost_reason
+from hil.solve import Fix, Solver
 from hil.units import ARCSEC
 
 FIXES = "fixes.jsonl"
@@ -284,15 +286,6 @@ class RunResult:
         if self.interrupted:
             return EXIT_TERMINATED if self.signal == "SIGTERM" else EXIT_INTERRUPTED
         return EXIT_OK
-
-
-def lateness_stats(values) -> dict:
-    """p50, p99 and max (ms) of trigger lateness values, and how many."""
-    lat = np.asarray([v for v in values if v is not None], float)
-    if lat.size == 0:
-        return {"p50_ms": float("nan"), "p99_ms": float("nan"), "max_ms": float("nan"), "n": 0}
-    return {"p50_ms": float(np.percentile(lat, 50)), "p99_ms": float(np.percentile(lat, 99)),
-            "max_ms": float(lat.max()), "n": int(lat.size)}
 
 
 # ----------------------------------------------------------------------------- preflight
@@ -607,7 +600,7 @@ class RecordWriter(threading.Thread):
         if job.fix.ok:
             r.solved += 1
         else:
-            r.lost[_lost_reason(job.fix.reason)] += 1
+            r.lost[lost_reason(job.fix.reason)] += 1
         if self.recorder is not None:
             try:
                 self.recorder.log_sample(line, frames, job.fix, job.row)
@@ -618,62 +611,12 @@ class RecordWriter(threading.Thread):
 
 
 # ------------------------------------------------------------------------------- solving
-class Tracker:
-    """Priors for the solver: none for the first sample (lost-in-space), then the last good fix
-    with its azimuth moved by the turntable's change since (sigma 0.01 deg, as hil.batch)."""
-
-    def __init__(self):
-        self.last: Fix | None = None
-        self.last_tt = 0.0
-
-    def prior(self, turntable_deg: float | None, plan_deg: float) -> Prior | None:
-        if self.last is None:
-            return None
-        tt = plan_deg if turntable_deg is None else turntable_deg
-        return Prior(self.last.lat_deg, self.last.lon_deg, (self.last.azimuth_deg + tt - self.last_tt) % 360.0,
-                     sigma_deg=0.01)
-
-    def update(self, fix: Fix, turntable_deg: float | None, plan_deg: float) -> None:
-        if fix.ok:
-            self.last, self.last_tt = fix, (plan_deg if turntable_deg is None else turntable_deg)
-
-
 def fix_line(fix: Fix, line: dict) -> dict:
     """The fix record (docs/formats.md) of a sample, with its plan and encoder angles (deg)."""
     rec = fix.record()
     rec["plan_turntable_deg"] = line.get("plan_turntable_deg")
     rec["turntable_deg"] = line.get("turntable_deg")
     return rec
-
-
-def solve_line(solver: Solver, line: dict, frames: dict, prior: Prior | None, height_m: float | None) -> Fix:
-    """Solve a sample from its line and frames in memory; a sample without usable data gives
-    ``ok: false`` with the reason (device errors first). A frame whose own time stamp disagrees
-    with the line's ``utc`` (:func:`hil.session.frame_time_problems`) is not used. A sample
-    solved without one of the device's cameras says so in its warnings. The solver removes its
-    device file's inclinometer bias from the reading (reading = true tilt + bias). A solver
-    that raises (a bug) gives ``ok: false`` with the exception, so one sample cannot end a
-    session."""
-    cams = solver.device.camera_names
-    bad_time = frame_time_problems(line.get("utc"), line.get("frame_utc"), line.get("exposure_s"))
-    usable = {k: v for k, v in frames.items() if v is not None and k in cams and k not in bad_time}
-    problems = [e for e in line.get("errors", []) if "warning" not in e and "reconnected" not in e]
-    problems += [f"camera {k}: {m}" for k, m in bad_time.items()]
-    if not usable:
-        return Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                   reason="; ".join(problems) or "no frames")
-    try:
-        fix = solver.solve(usable, line["utc"], line.get("tilt_deg"), line.get("met"), prior=prior,
-                           sample=line["sample"], height_m=height_m)
-    except Exception as exc:  # noqa: BLE001 -- see the docstring
-        return Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                   reason=f"solver failed: {type(exc).__name__}: {exc}")
-    if not fix.ok and problems:
-        fix.reason = "; ".join(problems + [fix.reason])
-    elif fix.ok and len(usable) < len(cams):
-        why = [e for e in problems if any(c in e for c in cams if c not in usable)]
-        fix.warnings.insert(0, cameras_warning(usable, cams, why))
-    return fix
 
 
 def _fast_clock(devices: DeviceSet) -> bool:
@@ -960,9 +903,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     for name, data in (twin_files or {}).items():
         out.mkdir(parents=True, exist_ok=True)
         write_atomic(out / name, data, "could not write the twin's file")
-    dov = ConstantDeflection(*site["dov_arcsec"]) if site and site.get("dov_arcsec") else None
-    solver = solver or Solver(device, dov=dov)
-    height = (site or {}).get("height_m")
+    solver = solver or site_solver(device, site)
     result = RunResult(out, first + len(angles), first_sample=first)
     if left:
         result.notes.append(f"--overwrite left what the suite does not write: {', '.join(left)}")
@@ -991,7 +932,9 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                             jpeg_quality=config.jpeg_quality, site=site, reference=reference, plan=plan,
                             bias_deg=device.inclinometer_bias_deg,
                             recording_id=writer.meta.get("field", {}).get("recording_id"))
-    stats = summ.RunningStats(site, reference, devices=[d.name for d in devices.instruments()])
+    truth = session.truth if state is not None else truth  # what the live figures are scored against
+    stats = summ.RunningStats(site, reference, devices=[d.name for d in devices.instruments()],
+                              scorer=Scorer.for_run(site, reference, truth))
     view = view or _NullView()
     stop = threading.Event()
     q: queue.Queue = queue.Queue(maxsize=config.queue_samples)
@@ -999,71 +942,174 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                       first=first, t_start=None if state is None else state.t_start)
     records = RecordWriter(writer, fixes, recorder, result, config.reserve_bytes, stop, disk_usage, png)
     records.timeout_s = config.writer_timeout_s
-    tracker = Tracker()
-    requests = StopRequests(stop, view.notice)
-    old_switch = sys.getswitchinterval()
-    t0 = time.perf_counter()
-    quick = True  # an exception escaping (a third Ctrl-C): end at once, like a kill
-    with requests:  # until the summary is written: a Ctrl-C while finishing must not lose it
+    run = FieldSession(config=config, result=result, acquisition=acq, queue=q, records=records, writer=writer,
+                       fixes=fixes, recorder=recorder,
+                       resolver=Resolver(solver, site=site, reference=reference), stats=stats, view=view,
+                       requests=StopRequests(stop, view.notice), stop=stop, on_sample=on_sample)
+    with run.requests:  # until the summary is written: a Ctrl-C while finishing must not lose it
         view.start(first + len(angles), plan)
-        try:
-            sys.setswitchinterval(0.001)  # the acquisition thread wakes on time even while others compute
-            records.start()
-            if state is not None:
-                _solve_unsolved(state.unsolved, session, solver, records, stats, height, requests)
-            acq.start()
-            _process(q, acq, records, solver, tracker, stats, view, result, height, on_sample, requests)
-            quick = False
-        finally:
-            sys.setswitchinterval(old_switch)
-            stop.set()
-            _finish(acq, records, writer, fixes, recorder, result, config, requests, t0, quick)
-            view.stop()
+        run.take(state.unsolved if state is not None else (), session if state is not None else None)
         _write_results(writer, result, summ)
     return result
 
 
-def _process(q, acq, records, solver, tracker, stats, view, result, height, on_sample, requests) -> None:
-    """The session loop (main thread): every sample acquisition queues is solved (unless a
-    second stop request came) and handed to the writer, until acquisition has ended and its
-    queue is empty. Stop requests are only read here, between samples."""
-    gave_up_at = None
-    while True:
+class FieldSession:
+    """One field session being taken, its state by name (:func:`run_session` builds it).
+
+    acquisition: the :class:`Acquisition` thread, handing samples over through ``queue``;
+    records: the :class:`RecordWriter` thread, writing to ``writer`` (the session folder),
+    ``fixes`` (fixes.jsonl) and ``recorder`` (the recording, or None), which :meth:`_finish`
+    closes; resolver: the solving state (:class:`hil.resolve.Resolver`); stats: the
+    live figures (:class:`field.summary.RunningStats`) shown by ``view``; requests: Ctrl-C and
+    SIGTERM (:class:`StopRequests`), ``stop`` the event that ends acquisition; result: what
+    the run did (:class:`RunResult`); on_sample(result, line, fix) after every sample."""
+
+    def __init__(self, *, config: RunConfig, result: RunResult, acquisition: Acquisition, queue: "queue.Queue",
+                 records: RecordWriter, writer: SessionWriter, fixes: JsonLines, recorder, resolver: Resolver, stats,
+                 view, requests: StopRequests, stop: threading.Event, on_sample: Callable | None = None):
+        self.config, self.result = config, result
+        self.acquisition, self.queue, self.records = acquisition, queue, records
+        self.writer, self.fixes, self.recorder = writer, fixes, recorder
+        self.resolver, self.stats, self.view = resolver, stats, view
+        self.requests, self.stop, self.on_sample = requests, stop, on_sample
+
+    def take(self, unsolved=(), session: Session | None = None) -> None:
+        """Start the writer, solve a resumed session's ``unsolved`` recorded samples, then take
+        and solve the new ones until acquisition ends; always end the threads and records
+        (:meth:`_finish`)."""
+        old_switch = sys.getswitchinterval()
+        t0 = time.perf_counter()
+        quick = True  # an exception escaping (a third Ctrl-C): end at once, like a kill
         try:
-            item = q.get(timeout=0.25)
-        except queue.Empty:
-            if not acq.is_alive() and q.empty():
-                return
-            if requests.count >= 2:  # stop at once: wait for the device call in progress at most 2 s
-                gave_up_at = gave_up_at or time.monotonic()
-                if time.monotonic() - gave_up_at > 2.0:
-                    acq.consumer_gone.set()
-                    if acq.busy_with is not None:
-                        result.notes.append(f"sample {acq.busy_with} was being taken when the run was stopped twice: "
-                                            "not taken")
-                    return
-            continue
-        if item is _END:
-            return
-        result.taken += 1
-        line = item.line
-        plan_deg = float(line["plan_turntable_deg"])
-        if records.error:
-            fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"), reason="not solved: not recorded")
-        elif requests.count >= 2:
-            fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
-                      reason=f"not solved: the run was stopped twice ({requests.signal}); 'hil field replay' solves it")
-        else:
-            fix = solve_line(solver, line, item.frames, tracker.prior(line.get("turntable_deg"), plan_deg), height)
-            tracker.update(fix, line.get("turntable_deg"), plan_deg)
-        row = stats.update(line, fix)
-        _hand_over(records, _Job(line, item.frames, fix, row), result, records.timeout_s)
-        view.update(stats)
-        if on_sample is not None:
+            sys.setswitchinterval(0.001)  # the acquisition thread wakes on time even while others compute
+            self.records.start()
+            if unsolved:
+                self._solve_unsolved(unsolved, session)
+            self.acquisition.start()
+            self._process()
+            quick = False
+        finally:
+            sys.setswitchinterval(old_switch)
+            self.stop.set()
+            self._finish(t0, quick)
+            self.view.stop()
+
+    def _process(self) -> None:
+        """The session loop (main thread): every sample acquisition queues is solved (unless a
+        second stop request came) and handed to the writer, until acquisition has ended and its
+        queue is empty. Stop requests are only read here, between samples."""
+        q, acq, records, result, requests = self.queue, self.acquisition, self.records, self.result, self.requests
+        gave_up_at = None
+        while True:
             try:
-                on_sample(result, line, fix)
-            except KeyboardInterrupt:
-                requests.request("SIGINT")
+                item = q.get(timeout=0.25)
+            except queue.Empty:
+                if not acq.is_alive() and q.empty():
+                    return
+                if requests.count >= 2:  # stop at once: wait for the device call in progress at most 2 s
+                    gave_up_at = gave_up_at or time.monotonic()
+                    if time.monotonic() - gave_up_at > 2.0:
+                        acq.consumer_gone.set()
+                        if acq.busy_with is not None:
+                            result.notes.append(f"sample {acq.busy_with} was being taken when the run was stopped "
+                                                "twice: not taken")
+                        return
+                continue
+            if item is _END:
+                return
+            result.taken += 1
+            line = item.line
+            if records.error:
+                fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"), reason="not solved: not recorded")
+            elif requests.count >= 2:
+                fix = Fix(ok=False, sample=line["sample"], utc=line.get("utc"),
+                          reason=f"not solved: the run was stopped twice ({requests.signal}); 'hil field replay' "
+                                 "solves it")
+            else:
+                fix = self.resolver.solve(line, item.frames)
+            row = self.stats.update(line, fix)
+            _hand_over(records, _Job(line, item.frames, fix, row), result, records.timeout_s)
+            self.view.update(self.stats)
+            if self.on_sample is not None:
+                try:
+                    self.on_sample(result, line, fix)
+                except KeyboardInterrupt:
+                    requests.request("SIGINT")
+
+    def _solve_unsolved(self, samples, session: Session) -> None:
+        """A resumed session's recorded samples without a fix record: solved from their files
+        (a resolver of their own, as the first samples of the session) and given to the writer
+        as fix records (and to the recording) before the new samples."""
+        resolver = Resolver(self.resolver.solver, site=self.resolver.site, reference=self.resolver.reference)
+        _track_from_records(resolver, session.folder / FIXES, samples[0].sample)
+        for sample in samples:
+            if self.requests.count:
+                return
+            line, frames, fix = solve_recorded(resolver, session, sample)
+            # scored as the live samples are: with the line's truth (which solving never sees)
+            row = self.stats.update(line if sample.truth is None else dict(line, truth=sample.truth), fix)
+            _hand_over(self.records, _Job(line, frames, fix, row, recorded=True), self.result, self.records.timeout_s)
+
+    def _finish(self, t0: float, quick: bool = False) -> None:
+        """End a run: wait (bounded; ``quick``: a second at most) for acquisition and the writer,
+        close the records, and put down in ``result`` why it stopped. Nothing here waits without
+        a limit."""
+        acq, records, result, config, requests = self.acquisition, self.records, self.result, self.config, self.requests
+        writer, fixes, recorder = self.writer, self.fixes, self.recorder
+        acq.consumer_gone.set()
+        acq.join(timeout=1.0 if quick else config.move_timeout_s + config.frame_timeout_s + 5.0)
+        hung = records.stuck
+        wait = 1.0 if quick or hung else config.writer_timeout_s
+        try:
+            records.jobs.put(_END, timeout=wait)
+        except queue.Full:
+            hung = True
+        records.join(timeout=wait)
+        hung = hung or records.is_alive()
+        result.elapsed_s = time.perf_counter() - t0
+        result.reconnects = acq.reconnects
+        result.interrupted, result.signal = requests.count > 0, requests.signal
+        if hung:
+            result.faults.append(f"the writer did not finish within {config.writer_timeout_s:.0f} s (a disk that hangs?): "
+                                 "the samples in flight are not recorded")
+        if records.error:
+            result.faults.append(records.error)
+        if acq.error is not None:
+            result.faults.append(f"acquisition failed: {type(acq.error).__name__}: {acq.error}")
+        if result.faults:
+            result.stopped = result.faults[0]
+        elif requests.signal:
+            result.stopped = "interrupted (Ctrl-C, SIGINT)" if requests.signal == "SIGINT" else "terminated (SIGTERM)"
+        if hung:
+            return  # closing files on a disk that hangs would hang too
+        for what, close in (("samples.jsonl", writer.close), ("fixes.jsonl", fixes.close)):
+            try:
+                close()
+            except OSError as exc:
+                result.faults.append(f"{what}: {exc}")
+        if recorder is not None:
+            try:
+                if result.stopped:
+                    recorder.log_text(None, "WARN" if not result.faults else "ERROR", f"session stopped: {result.stopped}")
+                recorder.close()
+            except Exception as exc:  # noqa: BLE001 -- the records are written; the recording's end is not
+                result.faults.append(f"recording: could not be closed ({type(exc).__name__}: {exc})")
+
+
+def _track_from_records(resolver: Resolver, fixes_path: Path, before: int) -> None:
+    """Set ``resolver`` to track from the last good fix record before sample ``before``, as the
+    run that recorded it did: a sample solved again on resume (e.g. one the recording lacks)
+    then gets the prior it had live, and so the same fix."""
+    from field.summary import read_fix_records
+
+    if not fixes_path.exists():
+        return
+    good = [r for _, r in read_fix_records(fixes_path)[0] if r.get("ok") and (r.get("sample") or 0) < before]
+    if good:
+        r = max(good, key=lambda x: x["sample"])
+        a = r["astronomic"]
+        resolver.update(Fix(ok=True, sample=r["sample"], lat_deg=a["lat_deg"], lon_deg=a["lon_deg"],
+                            azimuth_deg=a["azimuth_deg"]), r.get("turntable_deg"), r.get("plan_turntable_deg"))
 
 
 def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: float) -> None:
@@ -1081,62 +1127,6 @@ def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: f
                 records.stop.set()
     result.not_recorded["writer stuck"] += 1
     result.not_recorded_samples.append(int(job.line["sample"]))
-
-
-def _solve_unsolved(samples, session, solver, records, stats, height, requests) -> None:
-    """A resumed session's recorded samples without a fix record: solved from their files and
-    given to the writer as fix records (and to the recording) before the new samples."""
-    tracker = Tracker()
-    for sample in samples:
-        if requests.count:
-            return
-        line, frames, fix = solve_recorded(session, sample, solver, tracker, height)
-        row = stats.update(line, fix)
-        _hand_over(records, _Job(line, frames, fix, row, recorded=True), records.result, records.timeout_s)
-
-
-def _finish(acq, records, writer, fixes, recorder, result, config, requests, t0, quick=False) -> None:
-    """End a run: wait (bounded; ``quick``: a second at most) for acquisition and the writer,
-    close the records, and put down in ``result`` why it stopped. Nothing here waits without
-    a limit."""
-    acq.consumer_gone.set()
-    acq.join(timeout=1.0 if quick else config.move_timeout_s + config.frame_timeout_s + 5.0)
-    hung = records.stuck
-    wait = 1.0 if quick or hung else config.writer_timeout_s
-    try:
-        records.jobs.put(_END, timeout=wait)
-    except queue.Full:
-        hung = True
-    records.join(timeout=wait)
-    hung = hung or records.is_alive()
-    result.elapsed_s = time.perf_counter() - t0
-    result.reconnects = acq.reconnects
-    result.interrupted, result.signal = requests.count > 0, requests.signal
-    if hung:
-        result.faults.append(f"the writer did not finish within {config.writer_timeout_s:.0f} s (a disk that hangs?): "
-                             "the samples in flight are not recorded")
-    if records.error:
-        result.faults.append(records.error)
-    if acq.error is not None:
-        result.faults.append(f"acquisition failed: {type(acq.error).__name__}: {acq.error}")
-    if result.faults:
-        result.stopped = result.faults[0]
-    elif requests.signal:
-        result.stopped = "interrupted (Ctrl-C, SIGINT)" if requests.signal == "SIGINT" else "terminated (SIGTERM)"
-    if hung:
-        return  # closing files on a disk that hangs would hang too
-    for what, close in (("samples.jsonl", writer.close), ("fixes.jsonl", fixes.close)):
-        try:
-            close()
-        except OSError as exc:
-            result.faults.append(f"{what}: {exc}")
-    if recorder is not None:
-        try:
-            if result.stopped:
-                recorder.log_text(None, "WARN" if not result.faults else "ERROR", f"session stopped: {result.stopped}")
-            recorder.close()
-        except Exception as exc:  # noqa: BLE001 -- the records are written; the recording's end is not
-            result.faults.append(f"recording: could not be closed ({type(exc).__name__}: {exc})")
 
 
 def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
@@ -1184,16 +1174,6 @@ def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
                 result.faults.append(f"summary: {exc}")
     if result.summary is not None:
         result.summary["run"] = result.as_dict()
-
-
-def _lost_reason(reason: str) -> str:
-    """A short category of why a sample was not solved: the first device named in it, else the
-    solver's reason up to its first detail."""
-    head = reason.split(";", 1)[0].strip()
-    dev = head.split(":", 1)[0].strip()
-    if ":" in head and (dev in ("inclinometer", "met", "turntable") or dev.startswith("camera ")):
-        return f"{dev} failed"
-    return head.split("(", 1)[0].strip()[:80] or "unknown"
 
 
 # ------------------------------------------------------------------------------ front doors
@@ -1283,54 +1263,21 @@ def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]
     return cal, path
 
 
-def solve_recorded(session: Session, sample, solver: Solver, tracker: Tracker, height_m) -> tuple[dict, dict, Fix]:
-    """Solve one recorded sample from the session's files as the runner solved it live
-    (tracking from ``tracker``): (its line, its frames, its Fix). A frame that cannot be read
-    is left out with its reason among the line's errors; a line that cannot be used at all
-    (:attr:`hil.session.Sample.refused`) is not solved."""
-    line = sample.to_json()
-    line.pop("truth", None)
-    frames, problems = {}, []
-    for cam in solver.device.camera_names:
-        try:
-            frames[cam] = session.frame(sample, cam)
-        except SessionError as exc:
-            frames[cam] = None
-            if sample.frames.get(cam) is not None or cam in sample.frame_problems:
-                problems.append(f"camera {cam}: {exc}")
-    if sample.refused or sample.utc is None:
-        return line, frames, Fix(ok=False, sample=sample.sample if sample.sample >= 0 else None, utc=sample.utc,
-                                 reason=sample.refused or "; ".join(sample.errors) or "no UTC")
-    solve_with = dict(line, errors=list(dict.fromkeys(list(line.get("errors", [])) + problems)))
-    plan_deg = float(line.get("plan_turntable_deg") or 0.0)
-    fix = solve_line(solver, solve_with, frames, tracker.prior(line.get("turntable_deg"), plan_deg), height_m)
-    tracker.update(fix, line.get("turntable_deg"), plan_deg)
-    return line, frames, fix
-
-
 def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None) -> dict:
     """Re-solve every recorded sample of a session (e.g. with a new calibration) as the runner
-    did (lost-in-space first, tracking after), into ``out`` (default ``FOLDER/replay``):
-    fixes.jsonl and the summary. ``device``: a Device or device file (default: the session's).
-    Returns the summary."""
+    did (:mod:`hil.resolve`: the site prior first, tracking after), into ``out`` (default
+    ``FOLDER/replay``): fixes.jsonl and the summary. ``device``: a Device or device file
+    (default: the session's). Returns the summary."""
     from field import summary as summ
-    from hil.device import load_device
+    from hil.resolve import solve_session_lines
 
     session = Session(folder)
-    dev = device if isinstance(device, Device) else (load_device(device) if device else session.device())
-    site = session.site or {}
-    dov = ConstantDeflection(*site["dov_arcsec"]) if site.get("dov_arcsec") else None
-    solver = solver or Solver(dev, dov=dov)
     dest = Path(out) if out is not None else session.folder / "replay"
     dest.mkdir(parents=True, exist_ok=True)
-    tracker = Tracker()
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)
     try:
-        for sample in session.samples():
-            line, _, fix = solve_recorded(session, sample, solver, tracker, site.get("height_m"))
+        for line, fix in solve_session_lines(folder, device, solver=solver, progress=progress):
             fixes.write(fix_line(fix, line))
-            if progress is not None:
-                progress(fix)
     finally:
         fixes.close()
     meta = {"replay_of": str(session.folder), "device": str(device) if device is not None else "session's"}

@@ -27,6 +27,7 @@ from hil.device import nominal_device, save_device
 from hil.errors import SessionError
 from hil.metrics import position_error_m
 from hil.session import Session, read_frame
+from calibration.session_data import tilt_weight
 from mocks.twin import Faults
 
 ARCSEC = math.pi / 648000.0
@@ -202,8 +203,8 @@ def test_session_folder_and_combined_estimate(session):
     assert [x["sample"] for x in lines] == list(range(40)) == [f["sample"] for f in fixes]
     assert [x["plan_turntable_deg"] for x in lines] == [0.0] * 10 + [90.0] * 10 + [180.0] * 10 + [270.0] * 10
     assert all(abs(((x["turntable_deg"] - x["plan_turntable_deg"] + 180) % 360) - 180) < 0.01 for x in lines)
-    assert all(x["tilt_n"] == 10 for x in lines) and fixes[0]["mode"] == "lost-in-space"
-    assert all(f["mode"] == "tracking" for f in fixes[1:])
+    # the first sample is tracked from the site and reference azimuth of session.json (hil.resolve)
+    assert all(x["tilt_n"] == 10 for x in lines) and all(f["mode"] == "tracking" for f in fixes)
     # the recording holds every sample, each scalar equal to the one recomputed from the files,
     # and the frames of every 20th sample (--frames-every 20); the summary counts the same
     held = check_records(out)
@@ -224,6 +225,14 @@ def test_session_folder_and_combined_estimate(session):
     assert s["per_fix"]["overall"]["fixes"] == 40 and set(s["per_fix"]["positions"]) == {"0", "90", "180", "270"}
     text = (out / "summary.txt").read_text()
     assert "combined estimate" in text and f"{c['errors']['geodetic_position_m']:.1f} m" in text
+
+
+def test_a_field_session_is_weighted_by_its_tilt_n_in_the_calibration(session):
+    """The calibration weights each sample's inclinometer rows by the readings averaged into its
+    tilt (calibration.session_data.tilt_weight): a field session's are the runner's 10."""
+    out, _ = session
+    lines = list(Session(out).samples())
+    assert len(lines) == 40 and [tilt_weight(ln) for ln in lines] == [10] * 40
 
 
 def test_report_rebuilds_the_same_summary(session, tmp_path):
@@ -428,3 +437,29 @@ def test_command_line_refuses_bad_input_with_exit_code_2(tmp_path, args, message
     r = CliRunner().invoke(field_app, ["run", "--out", str(tmp_path / "x"), "--no-live", *args])
     assert r.exit_code == 2 and message in r.output and "Traceback" not in r.output
     assert not (tmp_path / "x" / "samples.jsonl").exists()
+
+
+def test_the_live_view_scores_with_the_summarys_scorer():
+    """RunningStats (the live view and the recording's error scalars) scores each fix with the
+    summary's hil.score.Scorer: on a twin session against the truth, and says so."""
+    from hil.score import Scorer
+    from hil.solve import Fix
+
+    site = {"lat_deg": 43.8, "lon_deg": 125.4, "height_m": 200.0, "dov_arcsec": [3.0, -2.0]}
+    ref = {"azimuth_deg": 64.0, "kind": "geodetic"}
+    truth = {"site": {"lat_deg": 43.8004, "lon_deg": 125.3997, "height_m": 201.0},
+             "astronomic": {"lat_deg": 43.8012, "lon_deg": 125.3990}, "azimuth_deg": 64.0011,
+             "azimuth_geodetic_deg": 64.0004}
+    geo = {"lat_deg": 43.80045, "lon_deg": 125.39975, "azimuth_deg": 154.0009}
+    line = {"sample": 7, "turntable_deg": 90.0003, "plan_turntable_deg": 90.0,
+            "truth": {"azimuth_deg": 154.0015, "azimuth_geodetic_deg": 154.0008}}
+    fix = Fix(ok=True, sample=7, lat_deg=43.8, lon_deg=125.4, azimuth_deg=154.0, geodetic=geo)
+    scorer = Scorer.for_run(site, ref, truth)
+    stats = RunningStats(site, ref, scorer=scorer)
+    assert stats.update(line, fix) == scorer.one(geo, line) and stats.label == "against the twin's truth"
+    from rich.console import Console
+
+    con = Console(record=True, width=140)
+    con.print(render(stats))
+    assert "against the twin's truth" in con.export_text()
+    assert RunningStats(site, ref).label == "against the surveyed reference"
