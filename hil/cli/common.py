@@ -11,6 +11,8 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
+from hil.errors import EXIT_BAD_INPUT, EXIT_STOPPED, WriteError
+
 #: The default of every ``--seed`` (the twin's world, the Monte Carlo draws, the hardware tests'
 #: twin): one default, so that a command run without it agrees with the others.
 SEED_DEFAULT = 1
@@ -38,9 +40,13 @@ def print_json(obj) -> None:
     sys.stdout.flush()
 
 
-def fail(exc: Exception, code: int = 2, stream: Console | None = None):
-    """Print ``error: ...`` (the exception names its file and field) and exit with ``code``."""
+def fail(exc: Exception, code: int | None = None, stream: Console | None = None):
+    """Print ``error: ...`` (the exception names its file and field) and exit with ``code``;
+    by default 3 (:data:`hil.errors.EXIT_STOPPED`) for a file that could not be written (disk
+    full, I/O: the input was fine) and 2 (bad input) for anything else."""
     say(exc, "error", "bold red", stream)
+    if code is None:
+        code = EXIT_STOPPED if isinstance(exc, WriteError) else EXIT_BAD_INPUT
     raise typer.Exit(code)
 
 
