@@ -219,8 +219,10 @@ def test_check_json_is_the_schema_record():
     the command's; each measurement with its unit."""
     jsonschema = pytest.importorskip("jsonschema")
     schema = json.loads((Path(__file__).parents[2] / "hil" / "check" / "schema.json").read_text())
-    res = hil("check", "--mock", "--only", "connect,inclinometer,met", "--inclinometer-s", 2, "--met-s", 10,
-              "--json")
+    # the default durations (on the twin's clock, seconds of real time): with the shortest
+    # allowed (10 readings) a healthy sensor's drift and noise estimates exceed their limits a few
+    # percent of the time (drift of thirds: sigma sqrt(6/n)), so a short run can fail a healthy twin
+    res = hil("check", "--mock", "--only", "connect,inclinometer,met", "--json")
     rec = one_object(res.stdout)
     jsonschema.validate(rec, schema)
     # the healthy twin passes (a marginal result exits 0 too, and says so)
