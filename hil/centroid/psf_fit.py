@@ -13,6 +13,7 @@ import numpy as np
 from scipy.special import erf
 
 from hil.centroid.detect import _peak_cross
+from hil.centroid.kernels import normal_matrices
 
 CONVERGED_PX = 2e-3
 """The fit stops when no star's position moved more than this in one step (px)."""
@@ -36,12 +37,6 @@ MAX_FIT_SIGMA = 5.0
 
 
 _SQRT2 = np.sqrt(2.0)
-
-
-_INV_SQRT_2PI = 1.0 / np.sqrt(2.0 * np.pi)
-
-
-_INV_SQRT2 = 1.0 / np.sqrt(2.0)
 
 
 def _neighbour_ratio_table() -> tuple[np.ndarray, np.ndarray]:
@@ -72,28 +67,6 @@ def _sigma_guess(f: np.ndarray, r: np.ndarray, c: np.ndarray, bg: np.ndarray, us
     n = ratio.size  # the median, as np.median computes it (mean of the middle two when even)
     rho = float(ratio[n // 2] if n % 2 else (ratio[n // 2 - 1] + ratio[n // 2]) / 2.0)
     return float(np.interp(rho, *_RHO_TABLE))
-
-
-def _pixel_integrals(edges: np.ndarray, mu: np.ndarray, s: np.ndarray, with_s: bool = True):
-    """Pixel-integrated unit Gaussian along the two axes of N windows and its derivatives.
-
-    edges: (2, N, w + 1) pixel edge coordinates ``x0 + j - 1/2`` of the pixel centres x0 + j
-    (px), along u then v; mu: (2, N) centres (u, v) and s: (N,) sigma (px). Returns E, dE/dmu
-    and (if ``with_s``, else None) dE/ds, each (2, N, w), with
-    E_j = Phi((x0 + j + 1/2 - mu) / s) - Phi((x0 + j - 1/2 - mu) / s); the w + 1 pixel edges are
-    shared between neighbouring pixels, so Phi and phi are evaluated once per edge.
-    """
-    inv = (1.0 / s)[:, None]
-    t = (edges - mu[:, :, None]) * inv
-    cdf = erf(t * _INV_SQRT2)
-    pdf = np.exp(-0.5 * t * t)
-    e = 0.5 * (cdf[..., 1:] - cdf[..., :-1])
-    scale = _INV_SQRT_2PI * inv
-    de_mu = (pdf[..., :-1] - pdf[..., 1:]) * scale
-    if not with_s:
-        return e, de_mu, None
-    tpdf = t * pdf
-    return e, de_mu, (tpdf[..., :-1] - tpdf[..., 1:]) * scale
 
 
 @dataclass
@@ -385,59 +358,30 @@ class _Model:
         first = np.stack([win.xs[:, 0], win.ys[:, 0]])  # first column, first row (px)
         self.edges = (first - 0.5)[:, :, None] + np.arange(w + 1)  # (2, N, w + 1) pixel edges
         self.validf = self.valid.astype(np.float64)
-        self.noise2 = (noise ** 2)[:, None]
-        self.wt = self.validf / self.noise2
-        self.s0 = s0
+        self.noise2 = noise ** 2
+        self.wt = self.validf / self.noise2[:, None]
+        self.s0 = np.ascontiguousarray(s0, dtype=np.float64)
         self.prior_w = np.where(prior, 1.0 / (SIGMA_PRIOR_REL * s0) ** 2, 0.0)
-        # rows: d mu / d(u, v, F, B[, s]), then the residual (one product gives J^T W J,
-        # J^T W r and chi^2)
-        self.rows = np.empty((n, npar + 1, w, w))
-        self.rows[:, 3] = 1.0
 
     def subset(self, idx: np.ndarray) -> "_Model":
-        """The model of windows ``idx`` only (sharing the work buffer)."""
+        """The model of windows ``idx`` only."""
         sub = object.__new__(_Model)
         sub.w, sub.fit_sigma, sub.gain, sub.npar = self.w, self.fit_sigma, self.gain, self.npar
         for name in ("valid", "y", "validf", "noise2", "wt", "s0", "prior_w"):
             setattr(sub, name, getattr(self, name)[idx])
         sub.edges = self.edges[:, idx]
-        sub.rows = self.rows[:idx.size]
         return sub
 
     def normal_matrix(self, par: np.ndarray) -> np.ndarray:
         """[[J^T W J, J^T W r], [r^T W J, chi^2]] (N, P + 1, P + 1) at parameters ``par``
         (N, P), the prior on s included: the normal matrix A is ``[:, :P, :P]``, the gradient
-        g ``[:, :P, P]``, chi^2 ``[:, P, P]``."""
-        w, npar, rows = self.w, self.npar, self.rows
-        k = par.shape[0]
-        flux = par[:, 2]
-        s = par[:, 4] if self.fit_sigma else self.s0
-        e, de_mu, de_s = _pixel_integrals(self.edges, par[:, :2].T, s, self.fit_sigma)
-        ex, ey = e[0][:, None, :], e[1][:, :, None]  # (k, 1, w) along u, (k, w, 1) along v
-        f3 = flux[:, None, None]
-        fe_y = f3 * ey
-        np.multiply(fe_y, de_mu[0][:, None, :], out=rows[:, 0])
-        np.multiply(f3 * de_mu[1][:, :, None], ex, out=rows[:, 1])
-        np.multiply(ey, ex, out=rows[:, 2])
-        if self.fit_sigma:
-            np.multiply(f3 * de_s[1][:, :, None], ex, out=rows[:, 4])
-            rows[:, 4] += fe_y * de_s[0][:, None, :]
-        flat = rows.reshape(k, npar + 1, w * w)
-        star = flux[:, None] * flat[:, 2]
-        if self.gain:
-            wt = self.validf / (self.noise2 + np.maximum(star, 0.0) / self.gain)
-        else:
-            wt = self.wt
-        res = flat[:, npar]
-        np.subtract(self.y, par[:, 3:4], out=res)
-        res -= star
-        m = (flat * wt[:, None, :]) @ flat.transpose(0, 2, 1)
-        if self.fit_sigma:  # the prior s ~ N(s0, (SIGMA_PRIOR_REL s0)^2)
-            ds = self.s0 - s
-            m[:, 4, 4] += self.prior_w
-            m[:, 4, npar] += self.prior_w * ds
-            m[:, npar, npar] += self.prior_w * ds * ds
-        return m
+        g ``[:, :P, P]``, chi^2 ``[:, P, P]`` (compiled: :func:`hil.centroid.kernels.normal_matrices`)."""
+        k, npar = par.shape[0], self.npar
+        out = np.empty((k, npar + 1, npar + 1))
+        normal_matrices(self.edges[0], self.edges[1], self.y, self.validf, self.noise2, self.wt,
+                        np.ascontiguousarray(par), self.s0, self.fit_sigma,
+                        float(self.gain) if self.gain else 0.0, self.prior_w, self.s0, out)
+        return out
 
 
 def _covariance(a_mat, ok, u, v, flux, bg, s) -> _Fit:
