@@ -21,7 +21,9 @@ times in ms:
 
 ``--save FILE.npz`` writes every centroid field of every frame (full frame and tracking);
 ``--compare FILE.npz`` compares this run's with a saved one, field by field, and prints the
-largest difference (run one with the code before a change and one after).
+largest difference (run one with the code before a change and one after). ``--code DIR``
+imports ``hil`` from DIR (e.g. ``git archive <commit> hil | tar -x -C DIR``) instead of the
+installed project, for a back-to-back pair "before / after" on the same machine state.
 """
 
 from __future__ import annotations
@@ -45,6 +47,22 @@ TRACK_RADIUS_PX = 19.0  # 3 x 0.01 deg x ~227 px/deg + SolverOptions.tracking_ra
 TRACK_OFFSET_PX = 0.5
 FIELDS = ("u", "v", "sigma_u", "sigma_v", "flux", "peak", "background", "noise", "snr",
           "significance", "psf_sigma", "npix", "nsat", "saturated", "prediction")
+
+
+def use_code(folder: str) -> None:
+    """Import ``hil`` from ``folder`` instead of the installed (editable) project."""
+    import importlib.abc
+    import importlib.machinery
+
+    root = str(Path(folder).resolve())
+    if not (Path(root) / "hil" / "__init__.py").is_file():
+        raise SystemExit(f"--code {folder}: no hil/__init__.py there")
+
+    class FromFolder(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path, target=None):
+            return importlib.machinery.PathFinder.find_spec(name, [root]) if name == "hil" else None
+
+    sys.meta_path.insert(0, FromFolder())
 
 
 def pin_one_core(cpu: int) -> str:
@@ -164,22 +182,25 @@ def main(argv=None) -> int:
     ap.add_argument("--cpu", type=int, default=0, help="the CPU to pin the process to (default 0)")
     ap.add_argument("--save", help="write every centroid field to this .npz")
     ap.add_argument("--compare", help="compare the centroids with this .npz (from --save)")
+    ap.add_argument("--code", help="import hil from this folder (another commit's files)")
     args = ap.parse_args(argv)
+    if args.code:
+        use_code(args.code)
     if args.n < 1 or args.repeat < 1:
         ap.error("--n and --repeat must be >= 1")
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     pin = pin_one_core(args.cpu)
-    samples = render(args.n, args.seed)
     t0 = time.perf_counter()
-    import hil.centroid  # noqa: F401  (import time, including any compiled kernels' set-up)
+    import hil.centroid  # import time, including the compiled kernels' set-up
     import_s = time.perf_counter() - t0
+    samples = render(args.n, args.seed)
     t, res = run(samples, args.repeat)
     load1 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     med = statistics.median
     f1, f3 = med(t["floor1"]), med(t["floor3"])
     print(f"centroiding, {args.n} samples x 3 frames 1024x768 uint16 (seed {args.seed}), {pin}, "
           f"fastest of {args.repeat}; load average (1 min) {load0:.2f} at start, {load1:.2f} at end; "
-          f"import hil.centroid {import_s:.2f} s")
+          f"import hil.centroid {import_s:.2f} s from {Path(hil.centroid.__file__).parents[2].name}")
     t3 = med(t["tetra3rs"]) if t["tetra3rs"] else None
     print(f"{'figure (median ms)':44s} {'ours':>8s} {'target':>28s} {'tetra3rs':>9s} {'/ floor':>8s}")
 
