@@ -1,11 +1,11 @@
 """Compiled (numba) inner loops of the centroider; each is the only implementation of its step.
 
-The PSF fit's normal matrices (:func:`normal_matrices`, used by
-:meth:`hil.centroid.psf_fit._Model.normal_matrix`) were ~40 numpy calls on small arrays per
-Levenberg-Marquardt iteration; one compiled loop over the stars and their window pixels does
-the same arithmetic in the same order per pixel, only the sums over a window's pixels are
-accumulated in a plain loop instead of numpy's matrix product (results agree to ~1e-15
-relative; docs/centroid.md, "Speed").
+The Levenberg-Marquardt iterations of the PSF fit (:func:`iterate_joint`, :func:`iterate_per_star`,
+called by :func:`hil.centroid.psf_fit._fit_psf`) were ~60 numpy calls on small arrays per
+iteration; here one compiled loop per star does the same arithmetic per pixel, in the same order,
+except that the sums over a window's pixels are accumulated in a plain loop instead of numpy's
+matrix product, the 5x5 solve is LAPACK's through numba, and erf/exp are the C library's
+(results agree with the numpy version to ~1e-14 px; docs/centroid.md, "Speed").
 
 Compiled code is cached on disk (``cache=True``): unless the user set ``NUMBA_CACHE_DIR``, the
 cache is the folder ``numba`` of the suite's cache folder (``$HIL_CACHE_DIR``, default
@@ -53,57 +53,211 @@ def _axis_integrals(edges, mu, inv, e, de_mu, de_s):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def normal_matrices(edges_u, edges_v, y, validf, noise2, wt_fixed, par, s_fixed, fit_sigma,
-                    gain, prior_w, s0, out):
-    """[[J^T W J, J^T W r], [r^T W J, chi^2]] of each window at its parameters, into ``out``.
+def _normal_matrix(model, i, par, fit_sigma, gain, m, work):
+    """[[J^T W J, J^T W r], [r^T W J, chi^2]] of window ``i`` at parameters ``par`` (P,) into
+    ``m`` (P + 1, P + 1), the prior on s included.
 
-    Window i (w x w pixels, row-major, v then u): edges_u, edges_v (K, w + 1) pixel edges (px);
-    y (K, w*w) data (ADU); validf (K, w*w) 1 for a usable pixel, else 0; noise2 (K,) background
-    variance (ADU^2); wt_fixed (K, w*w) validf / noise2 (used when gain is 0); par (K, P)
-    (u, v, F, B[, s]); s_fixed (K,) the sigma when not fitted; gain e-/ADU (0: no shot noise);
-    prior_w, s0 (K,) the Gaussian prior on s (weight, centre). out: (K, P + 1, P + 1), P = 5 if
-    fit_sigma else 4. Rows of J: d model / d(u, v, F, B[, s]); the last row/column is the
-    residual r = y - B - F E_u E_v.
+    model: the tuple of :meth:`hil.centroid.psf_fit._Model.arrays`, per window (K windows of
+    w x w pixels, row-major, v then u): edges_u, edges_v (K, w + 1) pixel edges (px); y (K, w*w)
+    data (ADU); validf (K, w*w) 1 for a usable pixel, else 0; noise2 (K,) background variance
+    (ADU^2); wt_fixed (K, w*w) validf / noise2 (used when gain is 0); s_fixed (K,) the sigma when
+    not fitted; prior_w, s0 (K,) the Gaussian prior on s (weight, centre). par: (u, v, F, B[, s]),
+    P = 5 if fit_sigma else 4; gain e-/ADU (0: no shot noise); work: (7, >= max(w, P + 1)).
+    Rows of J: d model / d(u, v, F, B[, s]); the last row/column is the residual
+    r = y - B - F E_u E_v; each pixel's terms are the ones numpy's version formed, in its order.
     """
-    k = par.shape[0]
+    edges_u, edges_v, y, validf, noise2, wt_fixed, s_fixed, prior_w, s0 = model
     w = edges_u.shape[1] - 1
     npar = 5 if fit_sigma else 4
-    ex, dex, dsx = np.empty(w), np.empty(w), np.empty(w)
-    ey, dey, dsy = np.empty(w), np.empty(w), np.empty(w)
-    jac = np.empty(npar + 1)
-    for i in range(k):
-        flux = par[i, 2]
-        bg = par[i, 3]
-        s = par[i, 4] if fit_sigma else s_fixed[i]
-        inv = 1.0 / s
-        _axis_integrals(edges_u[i], par[i, 0], inv, ex, dex, dsx)
-        _axis_integrals(edges_v[i], par[i, 1], inv, ey, dey, dsy)
-        m = out[i]
-        m[:, :] = 0.0
-        jac[3] = 1.0
-        for r in range(w):
-            fe_y = flux * ey[r]
-            fde_y = flux * dey[r]
-            fds_y = flux * dsy[r]
-            for c in range(w):
-                p = r * w + c
-                jac[0] = fe_y * dex[c]
-                jac[1] = fde_y * ex[c]
-                jac[2] = ey[r] * ex[c]
-                if fit_sigma:
-                    jac[4] = fds_y * ex[c] + fe_y * dsx[c]
-                star = flux * jac[2]
-                if gain:
-                    wt = validf[i, p] / (noise2[i] + max(star, 0.0) / gain)
-                else:
-                    wt = wt_fixed[i, p]
-                jac[npar] = (y[i, p] - bg) - star
-                for a in range(npar + 1):
-                    ja = jac[a] * wt
-                    for b in range(npar + 1):
-                        m[a, b] += ja * jac[b]
-        if fit_sigma:  # the prior s ~ N(s0, (SIGMA_PRIOR_REL s0)^2)
-            ds = s0[i] - s
-            m[4, 4] += prior_w[i]
-            m[4, npar] += prior_w[i] * ds
-            m[npar, npar] += prior_w[i] * ds * ds
+    ex, dex, dsx, ey, dey, dsy, jac = work[0], work[1], work[2], work[3], work[4], work[5], work[6]
+    flux = par[2]
+    bg = par[3]
+    s = par[4] if fit_sigma else s_fixed[i]
+    inv = 1.0 / s
+    _axis_integrals(edges_u[i], par[0], inv, ex, dex, dsx)
+    _axis_integrals(edges_v[i], par[1], inv, ey, dey, dsy)
+    m[:, :] = 0.0
+    jac[3] = 1.0
+    for r in range(w):
+        fe_y = flux * ey[r]
+        fde_y = flux * dey[r]
+        fds_y = flux * dsy[r]
+        for c in range(w):
+            p = r * w + c
+            jac[0] = fe_y * dex[c]
+            jac[1] = fde_y * ex[c]
+            jac[2] = ey[r] * ex[c]
+            if fit_sigma:
+                jac[4] = fds_y * ex[c] + fe_y * dsx[c]
+            star = flux * jac[2]
+            if gain:
+                wt = validf[i, p] / (noise2[i] + _nanmax(star, 0.0) / gain)
+            else:
+                wt = wt_fixed[i, p]
+            jac[npar] = (y[i, p] - bg) - star
+            for a in range(npar + 1):
+                ja = jac[a] * wt
+                for b in range(npar + 1):
+                    m[a, b] += ja * jac[b]
+    if fit_sigma:  # the prior s ~ N(s0, (SIGMA_PRIOR_REL s0)^2)
+        ds = s0[i] - s
+        m[4, 4] += prior_w[i]
+        m[4, npar] += prior_w[i] * ds
+        m[npar, npar] += prior_w[i] * ds * ds
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nanmax(a, b):
+    """max(a, b), NaN if either is NaN (as numpy.maximum)."""
+    if a != a or b != b:
+        return np.nan
+    return a if a >= b else b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nanmin(a, b):
+    """min(a, b), NaN if either is NaN (as numpy.minimum)."""
+    if a != a or b != b:
+        return np.nan
+    return a if a <= b else b
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _lm_step(m, lam, ok, step):
+    """Levenberg-Marquardt step (P,) into ``step`` from a normal matrix ``m`` (P + 1, P + 1) and
+    damping ``lam``: (A + lam diag(A)) step = g, zero if not ``ok``; the (u, v) part scaled down
+    to at most 1 px. Returns the largest |component| of the (u, v) part (NaN if any is)."""
+    npar = m.shape[0] - 1
+    if not ok:
+        step[:] = 0.0
+        return 0.0
+    a_reg = np.empty((npar, npar))
+    g = np.empty(npar)
+    for a in range(npar):
+        for b in range(npar):
+            a_reg[a, b] = m[a, b]
+        a_reg[a, a] += lam * a_reg[a, a] + 1e-300
+        g[a] = m[a, npar]
+    step[:] = np.linalg.solve(a_reg, g)
+    uv = _nanmax(abs(step[0]), abs(step[1]))
+    if not uv <= 1.0:  # NaN included
+        den = _nanmax(uv, 1.0)
+        step[0] /= den
+        step[1] /= den
+        uv = uv / den
+    return uv
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _trial(best, step, out, max_sigma):
+    """out = best + step, the flux kept above 0.1 of its value and sigma (if fitted) within
+    0.7-1.3 of its value and in [0.25, max_sigma] px."""
+    for a in range(best.size):
+        out[a] = best[a] + step[a]
+    out[2] = _nanmax(out[2], 0.1 * best[2])
+    if best.size == 5:
+        out[4] = _nanmin(_nanmax(out[4], _nanmax(0.7 * best[4], 0.25)),
+                         _nanmin(1.3 * best[4], max_sigma))
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _accept(m_new, bm, lam):
+    """Levenberg-Marquardt acceptance: True if chi^2 in ``m_new`` does not exceed the best's
+    (in ``bm``) by more than 1e-12 relative; the new damping (x0.3 but >= 1e-7, or x10)."""
+    npar = bm.shape[0] - 1
+    if m_new[npar, npar] <= bm[npar, npar] * (1 + 1e-12):
+        return True, _nanmax(lam * 0.3, 1e-7)
+    return False, lam * 10.0
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def iterate_joint(model, fit_sigma, gain, par, ok, starts, iterations, converged_px, max_sigma,
+                  best, best_m, step):
+    """Levenberg-Marquardt iterations, the stars ``starts[g]:starts[g + 1]`` of each group g
+    stopping together once every one's last step was accepted and below ``converged_px``
+    (hil.centroid.psf_fit._fit_psf). par (N, P) start; ok (N,) fit the star (else its step is
+    0). Fills best (N, P), best_m (N, P + 1, P + 1) and the last steps (N, P)."""
+    n, npar = par.shape
+    w = model[0].shape[1] - 1
+    work = np.empty((7, max(w, npar + 1)))
+    m_new = np.empty((npar + 1, npar + 1))
+    for g in range(starts.size - 1):
+        lo, hi = starts[g], starts[g + 1]
+        k = hi - lo
+        p = par[lo:hi].copy()
+        b = best[lo:hi]
+        bm = best_m[lo:hi]
+        st = step[lo:hi]
+        st_uv = np.zeros(k)
+        lam = np.full(k, 1e-4)
+        for j in range(k):
+            b[j] = p[j]
+            _normal_matrix(model, lo + j, p[j], fit_sigma, gain, bm[j], work)
+            st[j] = 0.0
+        for it in range(iterations):
+            if it:
+                moving = False
+                for j in range(k):
+                    _normal_matrix(model, lo + j, p[j], fit_sigma, gain, m_new, work)
+                    better, lam[j] = _accept(m_new, bm[j], lam[j])
+                    if better:
+                        b[j] = p[j]
+                        bm[j][:, :] = m_new
+                    if ok[lo + j] and not (better and st_uv[j] < converged_px):
+                        moving = True
+                if not moving:
+                    break
+            for j in range(k):
+                st_uv[j] = _lm_step(bm[j], lam[j], ok[lo + j], st[j])
+                _trial(b[j], st[j], p[j], max_sigma)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def iterate_per_star(model, fit_sigma, gain, par, ok, iterations, converged_px, step_chi2,
+                     max_sigma, best, best_m, step):
+    """Levenberg-Marquardt iterations, each star stopping on its own once a step from an
+    accepted point is below ``converged_px`` and step^T A step < ``step_chi2``; that step is
+    taken without another evaluation (hil.centroid.psf_fit._fit_psf). Stars not ``ok`` keep
+    their start, a zero normal matrix and step. Fills best, best_m, step as
+    :func:`iterate_joint`."""
+    n, npar = par.shape
+    w = model[0].shape[1] - 1
+    work = np.empty((7, max(w, npar + 1)))
+    m_new = np.empty((npar + 1, npar + 1))
+    bm = np.empty((npar + 1, npar + 1))
+    p = np.empty(npar)
+    b = np.empty(npar)
+    st = np.empty(npar)
+    for i in range(n):
+        best[i] = par[i]
+        best_m[i] = 0.0
+        step[i] = 0.0
+        if not ok[i]:
+            continue
+        p[:] = par[i]
+        b[:] = p
+        _normal_matrix(model, i, p, fit_sigma, gain, bm, work)
+        lam = 1e-4
+        accepted = True
+        for it in range(iterations):
+            if it:
+                _normal_matrix(model, i, p, fit_sigma, gain, m_new, work)
+                accepted, lam = _accept(m_new, bm, lam)
+                if accepted:
+                    b[:] = p
+                    bm[:, :] = m_new
+            st_uv = _lm_step(bm, lam, True, st)
+            _trial(b, st, p, max_sigma)
+            size = 0.0
+            for a in range(npar):
+                for c in range(npar):
+                    size += st[a] * bm[a, c] * st[c]
+            last = accepted and st_uv < converged_px and size < step_chi2
+            if it == iterations - 1 and not last:  # out of steps: the best point
+                p[:] = b
+                last = True
+            if last:
+                best[i] = p
+                best_m[i] = bm
+                step[i] = st
+                break

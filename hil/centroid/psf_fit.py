@@ -13,7 +13,7 @@ import numpy as np
 from scipy.special import erf
 
 from hil.centroid.detect import _peak_cross
-from hil.centroid.kernels import normal_matrices
+from hil.centroid import kernels
 
 CONVERGED_PX = 2e-3
 """The fit stops when no star's position moved more than this in one step (px)."""
@@ -218,130 +218,41 @@ def _fit_psf(win: _Windows, bg0: np.ndarray, noise: np.ndarray, *, s0, fit_sigma
                        best[:, 3], best[:, 4] if fit_sigma else s0.copy())
 
 
-def _trial(best: np.ndarray, step: np.ndarray) -> np.ndarray:
-    """Parameters best + step, with the flux kept above 0.1 of its value and sigma (if fitted)
-    within 0.7-1.3 of its value and in [0.25, MAX_FIT_SIGMA] px."""
-    trial = best + step
-    trial[:, 2] = np.maximum(trial[:, 2], 0.1 * best[:, 2])
-    if best.shape[1] == 5:
-        trial[:, 4] = np.minimum(np.maximum(trial[:, 4], np.maximum(0.7 * best[:, 4], 0.25)),
-                                 np.minimum(1.3 * best[:, 4], MAX_FIT_SIGMA))
-    return trial
-
-
 def _iterate_joint(model: "_Model", par: np.ndarray, ok: np.ndarray, iterations: int,
                    group: np.ndarray | None = None):
     """Levenberg-Marquardt iterations until every star's last step was accepted and below
     CONVERGED_PX: all stars together, or with ``group`` (N,) labels each group on its own (a
-    group's result is the one of fitting its windows alone). Stars of stopped groups leave the
-    compact working arrays. Returns the best parameters (N, P), their normal matrices
-    (N, P + 1, P + 1) and the last steps (N, P)."""
+    group's result is the one of fitting its windows alone). Returns the best parameters
+    (N, P), their normal matrices (N, P + 1, P + 1) and the last steps (N, P) (compiled:
+    :func:`hil.centroid.kernels.iterate_joint`)."""
     n, npar = par.shape
-    group = np.zeros(n, np.int64) if group is None else group
-    best, best_m, step = np.empty_like(par), np.empty((n, npar + 1, npar + 1)), np.zeros((n, npar))
-    idx, act, okk, grp = np.arange(n), model, ok, group
-    lam = np.full(n, 1e-4)
-    b, bm = par.copy(), model.normal_matrix(par)
-    st, st_uv = np.zeros((n, npar)), np.zeros(n)
-    p = par
-    for it in range(iterations):
-        if it:
-            better, b, bm, lam = _evaluate(act, p, b, bm, lam)
-            moving = ~(better & (st_uv < CONVERGED_PX)) & okk  # a NaN step keeps moving
-            if not moving.any():
-                break
-            stop = np.bincount(grp, weights=moving, minlength=int(grp.max()) + 1)[grp] == 0
-            if stop.any():
-                best[idx[stop]], best_m[idx[stop]], step[idx[stop]] = b[stop], bm[stop], st[stop]
-                keep = np.nonzero(~stop)[0]
-                idx, act = idx[keep], act.subset(keep)
-                b, bm, lam, okk, grp = b[keep], bm[keep], lam[keep], okk[keep], grp[keep]
-        st, st_uv = _lm_step(bm, lam, okk)
-        p = _trial(b, st)
-    best[idx], best_m[idx], step[idx] = b, bm, st
-    return best, best_m, step
-
-
-def _evaluate(model: "_Model", p: np.ndarray, b: np.ndarray, bm: np.ndarray, lam: np.ndarray):
-    """Levenberg-Marquardt acceptance of the trial parameters ``p`` (K, P) against the best
-    ``b`` so far and its normal matrices ``bm``: a trial that does not raise chi^2 becomes the
-    best and the damping ``lam`` falls (x0.3, >= 1e-7), else it rises x10. Returns (accepted
-    (K,), best, its normal matrices, damping)."""
-    npar = p.shape[1]
-    m = model.normal_matrix(p)
-    better = m[:, npar, npar] <= bm[:, npar, npar] * (1 + 1e-12)
-    if better.all():
-        return better, p, m, np.maximum(lam * 0.3, 1e-7)
-    return (better, np.where(better[:, None], p, b), np.where(better[:, None, None], m, bm),
-            np.where(better, np.maximum(lam * 0.3, 1e-7), lam * 10.0))
+    labels = np.zeros(n, np.int64) if group is None else np.asarray(group)
+    order = None if np.all(labels[1:] >= labels[:-1]) else np.argsort(labels, kind="stable")
+    if order is not None:  # the kernel takes each group's stars in one run
+        labels, par, ok = labels[order], par[order], ok[order]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(labels)) + 1, [n]]).astype(np.int64)
+    best, best_m, step = np.empty((n, npar)), np.empty((n, npar + 1, npar + 1)), np.empty((n, npar))
+    kernels.iterate_joint(model.arrays(order), model.fit_sigma, model.gain_value,
+                          np.ascontiguousarray(par), np.ascontiguousarray(ok), starts,
+                          int(iterations), float(CONVERGED_PX), float(MAX_FIT_SIGMA), best, best_m,
+                          step)
+    if order is None:
+        return best, best_m, step
+    inv = np.empty(n, np.int64)
+    inv[order] = np.arange(n)
+    return best[inv], best_m[inv], step[inv]
 
 
 def _iterate_per_star(model: "_Model", par: np.ndarray, ok: np.ndarray, iterations: int):
-    """Levenberg-Marquardt iterations, each star stopping on its own (see :func:`_fit_psf`);
-    the stars still iterating are kept in compact arrays. Returns as :func:`_iterate_joint`."""
+    """Levenberg-Marquardt iterations, each star stopping on its own (see :func:`_fit_psf`).
+    Returns as :func:`_iterate_joint` (compiled: :func:`hil.centroid.kernels.iterate_per_star`)."""
     n, npar = par.shape
-    best, step = par.copy(), np.zeros((n, npar))
-    best_m = np.zeros((n, npar + 1, npar + 1))
-    idx = np.nonzero(ok)[0]
-    if idx.size == 0:
-        return best, model.normal_matrix(par), step
-    act = model if idx.size == n else model.subset(idx)
-    p = par[idx]
-    b, bm = p, act.normal_matrix(p)
-    lam = np.full(idx.size, 1e-4)
-    accepted = np.ones(idx.size, dtype=bool)
-    for it in range(iterations):
-        if it:
-            accepted, b, bm, lam = _evaluate(act, p, b, bm, lam)
-        st, st_uv = _lm_step(bm, lam)
-        p = _trial(b, st)
-        last = accepted & _small_step(st, st_uv, bm)
-        if it == iterations - 1:  # out of steps: the best point, unless the step was small
-            p = np.where(last[:, None], p, b)
-            last[:] = True
-        if last.any():
-            done = idx[last]
-            best[done], best_m[done], step[done] = p[last], bm[last], st[last]
-            keep = np.nonzero(~last)[0]
-            if keep.size == 0:
-                break
-            idx, act = idx[keep], act.subset(keep)
-            p, b, bm, lam, accepted = p[keep], b[keep], bm[keep], lam[keep], accepted[keep]
+    best, best_m, step = np.empty((n, npar)), np.empty((n, npar + 1, npar + 1)), np.empty((n, npar))
+    kernels.iterate_per_star(model.arrays(), model.fit_sigma, model.gain_value,
+                             np.ascontiguousarray(par), np.ascontiguousarray(ok), int(iterations),
+                             float(CONVERGED_PX), float(STEP_CHI2), float(MAX_FIT_SIGMA), best,
+                             best_m, step)
     return best, best_m, step
-
-
-def _small_step(step: np.ndarray, step_uv: np.ndarray, m: np.ndarray) -> np.ndarray:
-    """(K,) True where a step (K, P), whose (u, v) part has the largest component ``step_uv``
-    (K,), moves (u, v) by less than CONVERGED_PX and is small against
-    the star's own uncertainties: step^T A step < STEP_CHI2 (A the normal matrix, the inverse
-    covariance, in ``m`` as from :meth:`_Model.normal_matrix`), i.e. below sqrt(STEP_CHI2)
-    standard errors along any direction of the parameters (u, v, F, B[, s])."""
-    npar = step.shape[1]
-    size = np.einsum("np,npq,nq->n", step, m[:, :npar, :npar], step)
-    return (step_uv < CONVERGED_PX) & (size < STEP_CHI2)
-
-
-def _lm_step(m: np.ndarray, lam: np.ndarray, ok: np.ndarray | None = None) -> np.ndarray:
-    """Levenberg-Marquardt steps (K, P) from the normal matrices of :meth:`_Model.normal_matrix`
-    (K, P + 1, P + 1) and damping factors (K,): (A + lam diag(A)) step = g, zero where not
-    ``ok`` (default: all ok); the (u, v) part is scaled down to at most 1 px. Returns the steps
-    and the largest |component| of their (u, v) parts (K,)."""
-    npar = m.shape[1] - 1
-    a_reg = m[:, :npar, :npar].copy()
-    diag = a_reg.reshape(a_reg.shape[0], -1)[:, ::npar + 1]
-    diag += lam[:, None] * diag + 1e-300
-    g = m[:, :npar, npar:]
-    if ok is not None and not ok.all():
-        a_reg[~ok] = np.eye(npar)
-        g = np.where(ok[:, None, None], g, 0.0)
-    step = np.linalg.solve(a_reg, g)[:, :, 0]
-    uv = np.abs(step[:, :2]).max(axis=1)
-    big = ~(uv <= 1.0)  # NaN included, as np.maximum(NaN, 1) would
-    if big.any():  # max |x / d| = max |x| / d (division is monotonic): no second pass
-        den = np.maximum(uv, 1.0)
-        step[:, :2] /= den[:, None]
-        uv = uv / den
-    return step, uv
 
 
 class _Model:
@@ -363,25 +274,19 @@ class _Model:
         self.s0 = np.ascontiguousarray(s0, dtype=np.float64)
         self.prior_w = np.where(prior, 1.0 / (SIGMA_PRIOR_REL * s0) ** 2, 0.0)
 
-    def subset(self, idx: np.ndarray) -> "_Model":
-        """The model of windows ``idx`` only."""
-        sub = object.__new__(_Model)
-        sub.w, sub.fit_sigma, sub.gain, sub.npar = self.w, self.fit_sigma, self.gain, self.npar
-        for name in ("valid", "y", "validf", "noise2", "wt", "s0", "prior_w"):
-            setattr(sub, name, getattr(self, name)[idx])
-        sub.edges = self.edges[:, idx]
-        return sub
+    @property
+    def gain_value(self) -> float:
+        """The gain (e-/ADU) for the kernels, 0.0 for none."""
+        return float(self.gain) if self.gain else 0.0
 
-    def normal_matrix(self, par: np.ndarray) -> np.ndarray:
-        """[[J^T W J, J^T W r], [r^T W J, chi^2]] (N, P + 1, P + 1) at parameters ``par``
-        (N, P), the prior on s included: the normal matrix A is ``[:, :P, :P]``, the gradient
-        g ``[:, :P, P]``, chi^2 ``[:, P, P]`` (compiled: :func:`hil.centroid.kernels.normal_matrices`)."""
-        k, npar = par.shape[0], self.npar
-        out = np.empty((k, npar + 1, npar + 1))
-        normal_matrices(self.edges[0], self.edges[1], self.y, self.validf, self.noise2, self.wt,
-                        np.ascontiguousarray(par), self.s0, self.fit_sigma,
-                        float(self.gain) if self.gain else 0.0, self.prior_w, self.s0, out)
-        return out
+    def arrays(self, order: np.ndarray | None = None) -> tuple:
+        """The per-window arrays the kernels take (hil.centroid.kernels._normal_matrix), in the
+        windows' order or in ``order``."""
+        arrs = (self.edges[0], self.edges[1], self.y, self.validf, self.noise2, self.wt, self.s0,
+                self.prior_w, self.s0)
+        if order is not None:
+            arrs = tuple(a[order] for a in arrs)
+        return tuple(np.ascontiguousarray(a, dtype=np.float64) for a in arrs)
 
 
 def _covariance(a_mat, ok, u, v, flux, bg, s) -> _Fit:
