@@ -123,6 +123,36 @@ def _nanmin(a, b):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
+def _solve(a, x):
+    """Solve a x = b in place (a (P, P) overwritten, x holds b on entry): LU factorisation with
+    partial pivoting (LAPACK's dgetf2: the first largest |pivot|), then the two triangles."""
+    n = a.shape[0]
+    for k in range(n):
+        piv = k
+        big = abs(a[k, k])
+        for r in range(k + 1, n):
+            if abs(a[r, k]) > big:
+                big = abs(a[r, k])
+                piv = r
+        if piv != k:
+            for c in range(n):
+                a[k, c], a[piv, c] = a[piv, c], a[k, c]
+            x[k], x[piv] = x[piv], x[k]
+        inv = 1.0 / a[k, k]
+        for r in range(k + 1, n):
+            f = a[r, k] * inv
+            a[r, k] = f
+            for c in range(k + 1, n):
+                a[r, c] -= f * a[k, c]
+            x[r] -= f * x[k]
+    for k in range(n - 1, -1, -1):
+        acc = x[k]
+        for c in range(k + 1, n):
+            acc -= a[k, c] * x[c]
+        x[k] = acc / a[k, k]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _lm_step(m, lam, ok, step):
     """Levenberg-Marquardt step (P,) into ``step`` from a normal matrix ``m`` (P + 1, P + 1) and
     damping ``lam``: (A + lam diag(A)) step = g, zero if not ``ok``; the (u, v) part scaled down
@@ -132,13 +162,12 @@ def _lm_step(m, lam, ok, step):
         step[:] = 0.0
         return 0.0
     a_reg = np.empty((npar, npar))
-    g = np.empty(npar)
     for a in range(npar):
         for b in range(npar):
             a_reg[a, b] = m[a, b]
         a_reg[a, a] += lam * a_reg[a, a] + 1e-300
-        g[a] = m[a, npar]
-    step[:] = np.linalg.solve(a_reg, g)
+        step[a] = m[a, npar]
+    _solve(a_reg, step)
     uv = _nanmax(abs(step[0]), abs(step[1]))
     if not uv <= 1.0:  # NaN included
         den = _nanmax(uv, 1.0)

@@ -13,7 +13,6 @@ import numpy as np
 from scipy.special import erf
 
 from hil.centroid.detect import _peak_cross
-from hil.centroid import kernels
 
 CONVERGED_PX = 2e-3
 """The fit stops when no star's position moved more than this in one step (px)."""
@@ -218,6 +217,14 @@ def _fit_psf(win: _Windows, bg0: np.ndarray, noise: np.ndarray, *, s0, fit_sigma
                        best[:, 3], best[:, 4] if fit_sigma else s0.copy())
 
 
+def _kernels():
+    """The compiled kernels (hil.centroid.kernels), imported at the first fit: importing
+    hil.centroid does not import numba."""
+    from hil.centroid import kernels
+
+    return kernels
+
+
 def _iterate_joint(model: "_Model", par: np.ndarray, ok: np.ndarray, iterations: int,
                    group: np.ndarray | None = None):
     """Levenberg-Marquardt iterations until every star's last step was accepted and below
@@ -232,7 +239,7 @@ def _iterate_joint(model: "_Model", par: np.ndarray, ok: np.ndarray, iterations:
         labels, par, ok = labels[order], par[order], ok[order]
     starts = np.concatenate([[0], np.flatnonzero(np.diff(labels)) + 1, [n]]).astype(np.int64)
     best, best_m, step = np.empty((n, npar)), np.empty((n, npar + 1, npar + 1)), np.empty((n, npar))
-    kernels.iterate_joint(model.arrays(order), model.fit_sigma, model.gain_value,
+    _kernels().iterate_joint(model.arrays(order), model.fit_sigma, model.gain_value,
                           np.ascontiguousarray(par), np.ascontiguousarray(ok), starts,
                           int(iterations), float(CONVERGED_PX), float(MAX_FIT_SIGMA), best, best_m,
                           step)
@@ -248,7 +255,7 @@ def _iterate_per_star(model: "_Model", par: np.ndarray, ok: np.ndarray, iteratio
     Returns as :func:`_iterate_joint` (compiled: :func:`hil.centroid.kernels.iterate_per_star`)."""
     n, npar = par.shape
     best, best_m, step = np.empty((n, npar)), np.empty((n, npar + 1, npar + 1)), np.empty((n, npar))
-    kernels.iterate_per_star(model.arrays(), model.fit_sigma, model.gain_value,
+    _kernels().iterate_per_star(model.arrays(), model.fit_sigma, model.gain_value,
                              np.ascontiguousarray(par), np.ascontiguousarray(ok), int(iterations),
                              float(CONVERGED_PX), float(STEP_CHI2), float(MAX_FIT_SIGMA), best,
                              best_m, step)
