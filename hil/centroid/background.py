@@ -170,17 +170,19 @@ def _cell_median(blocks: np.ndarray, ny: int, nx: int) -> np.ndarray:
     k = c * c
     m = blocks.shape[0]
     vals = blocks.reshape(m, ny, c, nx, c).transpose(0, 1, 3, 2, 4).reshape(m, ny, nx, k)
-    srt = np.sort(vals, axis=3)  # faster than a two-index partition for 16 values
+    srt = np.sort(vals, axis=3)  # numpy's vectorised sort beats a compiled insertion sort here
     return 0.5 * (srt[..., (k - 1) // 2] + srt[..., k // 2])
 
 
 def _grid_median3(g: np.ndarray) -> np.ndarray:
     """3x3 median filter over the last two axes of a stack of small grids; the edges are padded
-    by linear extrapolation, so that a plane (a background gradient) passes unchanged."""
-    p = _extend_linear(g)
-    ny, nx = g.shape[1:]
-    stack = np.stack([p[:, i:i + ny, j:j + nx] for i in range(3) for j in range(3)], axis=-1)
-    return np.sort(stack, axis=-1)[..., 4]
+    by linear extrapolation, so that a plane (a background gradient) passes unchanged
+    (compiled: :func:`hil.centroid.kernels.median3`)."""
+    from hil.centroid import kernels
+
+    out = np.empty(g.shape)
+    kernels.median3(_extend_linear(g), out)
+    return out
 
 
 def _background_of(f: np.ndarray, offset: float, quantum: float) -> BackgroundModel:

@@ -68,17 +68,13 @@ _STRICT_8 = np.array([tuple(o) in _BEFORE for o in _OFFSETS_8])
 def _local_maxima(img: np.ndarray, idx: np.ndarray) -> np.ndarray:
     """Subset of flat indices ``idx`` that are local maxima of ``img`` (edges clipped): > the 4
     neighbours before them in row-major order and >= the 4 after, so a flat plateau (a
-    saturated core) yields one maximum, not one per pixel. All 8 neighbours are compared at
-    once."""
-    h, w = img.shape
-    r, c = np.divmod(idx, w)
-    rr = r + _OFFSETS_8[:, :1]  # (8, n)
-    cc = c + _OFFSETS_8[:, 1:]
-    inside = (rr >= 0) & (rr < h) & (cc >= 0) & (cc < w)
-    nb = img[np.minimum(np.maximum(rr, 0), h - 1), np.minimum(np.maximum(cc, 0), w - 1)]
-    val = img.ravel()[idx]
-    wins = np.where(_STRICT_8[:, None], val > nb, val >= nb)
-    return idx[np.all(wins | ~inside, axis=0)]
+    saturated core) yields one maximum, not one per pixel (compiled:
+    :func:`hil.centroid.kernels.local_maxima`)."""
+    from hil.centroid import kernels
+
+    keep = np.empty(idx.size, dtype=bool)
+    kernels.local_maxima(img, np.ascontiguousarray(idx, dtype=np.int64), _OFFSETS_8, _STRICT_8, keep)
+    return idx[keep]
 
 
 def _peak_cross(img: np.ndarray, r: np.ndarray, c: np.ndarray, bg: np.ndarray):

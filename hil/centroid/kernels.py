@@ -5,7 +5,9 @@ called by :func:`hil.centroid.psf_fit._fit_psf`) were ~60 numpy calls on small a
 iteration; here one compiled loop per star does the same arithmetic per pixel, in the same order,
 except that the sums over a window's pixels are accumulated in a plain loop instead of numpy's
 matrix product, the 5x5 solve is LAPACK's through numba, and erf/exp are the C library's
-(results agree with the numpy version to ~1e-14 px; docs/centroid.md, "Speed").
+(results agree with the numpy version to ~1e-14 px; docs/centroid.md, "Speed"). The
+background's 3x3 median of the cell grid (:func:`median3`) and the local-maximum test of the
+detection (:func:`local_maxima`) are exact (the same values as numpy's).
 
 Compiled code is cached on disk (``cache=True``): unless the user set ``NUMBA_CACHE_DIR``, the
 cache is the folder ``numba`` of the suite's cache folder (``$HIL_CACHE_DIR``, default
@@ -290,3 +292,54 @@ def iterate_per_star(model, fit_sigma, gain, par, ok, iterations, converged_px, 
                 best_m[i] = bm
                 step[i] = st
                 break
+
+
+@numba.njit(cache=True, nogil=True)
+def _sort_small(buf, n):
+    """Insertion sort of buf[:n] in place, NaN last (numpy's order)."""
+    for i in range(1, n):
+        x = buf[i]
+        j = i - 1
+        while j >= 0 and (buf[j] > x or (buf[j] != buf[j] and x == x)):
+            buf[j + 1] = buf[j]
+            j -= 1
+        buf[j + 1] = x
+
+
+@numba.njit(cache=True, nogil=True)
+def median3(p, out):
+    """3x3 median filter: p (m, ny + 2, nx + 2) padded grids -> out (m, ny, nx)."""
+    buf = np.empty(9)
+    for q in range(out.shape[0]):
+        for i in range(out.shape[1]):
+            for j in range(out.shape[2]):
+                n = 0
+                for a in range(3):
+                    for b in range(3):
+                        buf[n] = p[q, i + a, j + b]
+                        n += 1
+                _sort_small(buf, 9)
+                out[q, i, j] = buf[4]
+
+
+@numba.njit(cache=True, nogil=True)
+def local_maxima(img, idx, offsets, strict, keep):
+    """keep[t] = True where pixel idx[t] (flat, row-major) of ``img`` beats its neighbours
+    img[r + dr, c + dc] for (dr, dc) in ``offsets`` (8, 2) inside the image: strictly (>) where
+    ``strict``, else >=."""
+    h, w = img.shape
+    for t in range(idx.size):
+        r = idx[t] // w
+        c = idx[t] - r * w
+        val = img[r, c]
+        win = True
+        for o in range(offsets.shape[0]):
+            rr = r + offsets[o, 0]
+            cc = c + offsets[o, 1]
+            if rr < 0 or rr >= h or cc < 0 or cc >= w:
+                continue
+            nb = img[rr, cc]
+            if not (val > nb if strict[o] else val >= nb):
+                win = False
+                break
+        keep[t] = win
