@@ -190,6 +190,10 @@ def main(argv=None) -> int:
         ap.error("--n and --repeat must be >= 1")
     load0 = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     pin = pin_one_core(args.cpu)
+    import cv2
+
+    cv2.setNumThreads(1)  # one core: as benchmarks/solve.py
+    pin += ", OpenCV on 1 thread"
     t0 = time.perf_counter()
     import hil.centroid  # import time, including the compiled kernels' set-up
     import_s = time.perf_counter() - t0

@@ -21,7 +21,8 @@ the SNR) and its speed are in docs/centroid.md.
 Modules, each one step: :mod:`~hil.centroid.frame` (input checks, saturation, status, the
 result), :mod:`~hil.centroid.background`, :mod:`~hil.centroid.detect`,
 :mod:`~hil.centroid.psf_fit`, :mod:`~hil.centroid.measure` (candidates to accepted stars),
-:mod:`~hil.centroid.full_frame` and :mod:`~hil.centroid.tracking`.
+:mod:`~hil.centroid.full_frame` and :mod:`~hil.centroid.tracking`; the compiled (numba) inner
+loops of the fit, the background and the detection are in :mod:`~hil.centroid.kernels`.
 """
 
 from hil.centroid.background import BackgroundModel, estimate_background
