@@ -4,15 +4,15 @@ The Levenberg-Marquardt iterations of the PSF fit (:func:`iterate_joint`, :func:
 called by :func:`hil.centroid.psf_fit._fit_psf`) were ~60 numpy calls on small arrays per
 iteration; here one compiled loop per star does the same arithmetic per pixel, in the same order,
 except that the sums over a window's pixels are accumulated in a plain loop instead of numpy's
-matrix product, the 5x5 solve is LAPACK's through numba, and erf/exp are the C library's
-(results agree with the numpy version to ~1e-14 px; docs/centroid.md, "Speed"). The
+matrix product, the 4x4/5x5 solve is an own LU with partial pivoting instead of LAPACK's, and
+erf/exp are the C library's (results agree with the numpy version to ~3e-14 px; docs/centroid.md, "Speed"). The
 background's 3x3 median of the cell grid (:func:`median3`) and the local-maximum test of the
 detection (:func:`local_maxima`) are exact (the same values as numpy's).
 
 Compiled code is cached on disk (``cache=True``): unless the user set ``NUMBA_CACHE_DIR``, the
 cache is the folder ``numba`` of the suite's cache folder (``$HIL_CACHE_DIR``, default
-``~/.cache/celestial-hil``), so a read-only install works. The first call of a new install
-compiles (a few seconds, docs/centroid.md); later processes load the cache.
+``~/.cache/celestial-hil``), so a read-only install works. The first fit of a new cache
+compiles (20-30 s on a busy 2-core machine, docs/centroid.md); later processes load the cache.
 """
 
 from __future__ import annotations
