@@ -12,7 +12,7 @@ detection (:func:`local_maxima`) are exact (the same values as numpy's).
 Compiled code is cached on disk (``cache=True``): unless the user set ``NUMBA_CACHE_DIR``, the
 cache is the folder ``numba`` of the suite's cache folder (``$HIL_CACHE_DIR``, default
 ``~/.cache/celestial-hil``), so a read-only install works. The first fit of a new cache
-compiles (20-30 s on a busy 2-core machine, docs/centroid.md); later processes load the cache.
+compiles (15-34 s on a busy 2-core machine, docs/centroid.md); later processes load the cache.
 """
 
 from __future__ import annotations
@@ -25,7 +25,10 @@ import numpy as np
 from hil.catalog import cache_dir
 
 if not numba.config.CACHE_DIR:  # read by numba when a function's cache is first located
-    numba.config.CACHE_DIR = str(cache_dir() / "numba")
+    try:
+        numba.config.CACHE_DIR = str(cache_dir() / "numba")
+    except OSError:  # no writable cache folder: numba's own places (next to this file, ~/.cache)
+        pass
 
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
