@@ -63,6 +63,7 @@ deflection data.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -252,10 +253,20 @@ class PositionEstimate:
     lon_deg: float
     azimuth0_deg: float
     turntable_deg: float
+    scatter_arcsec: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    sigma: dict | None = None
 
     def as_dict(self) -> dict:
-        return {k: getattr(self, k) for k in ("angle_deg", "n", "n_rejected", "lat_deg", "lon_deg",
-                                              "azimuth0_deg", "turntable_deg")}
+        out = {k: getattr(self, k) for k in ("angle_deg", "n", "n_rejected", "lat_deg", "lon_deg",
+                                             "azimuth0_deg", "turntable_deg")}
+        out["scatter_arcsec"] = dict(zip(("east", "north", "azimuth0"), self.scatter_arcsec))
+        if self.sigma is not None:
+            out["sigma"] = self.sigma
+        return out
+
+    def random_cov(self) -> np.ndarray:
+        """(3, 3) random covariance (arcsec^2) of the mean's (d_E, d_N, d_A): scatter^2 / n."""
+        return np.diag(np.square(self.scatter_arcsec)) / max(self.n, 1)
 
 
 @dataclass
@@ -280,9 +291,42 @@ class Combined:
     corrected_lon_deg: np.ndarray = field(repr=False)
     corrected_az_deg: np.ndarray = field(repr=False)
     dov_arcsec: tuple[float, float] = (0.0, 0.0)
+    random_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan), repr=False)
+    birge_ratio: float = math.nan
+    sigma: dict | None = None
+    geodetic_sigma: dict | None = None
+    systematics: dict | None = None
 
     def as_dict(self) -> dict:
         """JSON-ready summary (no per-fix arrays)."""
+        out = self._as_dict()
+        if self.sigma is not None:
+            out["astronomic"]["sigma"] = self.sigma
+            out["geodetic"] = {**self.geodetic, "sigma": self.geodetic_sigma}
+            out["uncertainty"] = {"birge_ratio": self.birge_ratio, "systematics": self.systematics,
+                                  "random_sigma_arcsec": dict(zip(("east", "north", "azimuth0"),
+                                                                  np.sqrt(np.diag(self.random_cov)).tolist()))}
+        return out
+
+    def attach_sigma(self, syst, height_m: float = 0.0) -> None:
+        """State the 1-sigma of the estimate and of each position's mean (:mod:`field.uncertainty`)
+        from the random covariance found by :func:`combine` and the session's systematics."""
+        from field.uncertainty import combined_covariance, geodetic_cov, sigma_dict
+
+        cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
+                                  self.azimuth0_deg, syst, self.bias_arcsec is not None)
+        self.sigma = sigma_dict(cov, self.lat_deg, self.lon_deg, height_m)
+        self.geodetic_sigma = sigma_dict(geodetic_cov(cov, self.lat_deg, syst.deflection), self.geodetic["lat_deg"],
+                                         self.geodetic["lon_deg"], height_m)
+        self.systematics = syst.as_dict()
+        for p in self.positions:
+            pc = p.random_cov()
+            pc[2, 2] += syst.calibration[2, 2]
+            t = math.tan(math.radians(self.lat_deg))
+            j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])
+            p.sigma = sigma_dict(j @ pc @ j.T, p.lat_deg, p.lon_deg, height_m)
+
+    def _as_dict(self) -> dict:
         return {"astronomic": {"lat_deg": self.lat_deg, "lon_deg": self.lon_deg, "azimuth0_deg": self.azimuth0_deg},
                 "geodetic": self.geodetic,
                 "bias_arcsec": None if self.bias_arcsec is None else list(self.bias_arcsec),
@@ -341,18 +385,22 @@ def combine(lat_deg, lon_deg, az_deg, position_deg, turntable_deg=None, *, dov_a
         used_local[keep] = True
         groups.append((key, m, keep, _normalise(up[keep].mean(0)), _normalise(x[keep].mean(0)),
                        _normalise(y[keep].mean(0))))
-    u_vec, bias = _solve_positions([g[3] for g in groups], [g[4] for g in groups], [g[5] for g in groups])
+    scatter = [_scatter_arcsec(up[keep], g_up) for _, _, keep, g_up, _, _ in groups]
+    u_vec, bias, design = _solve_positions([g[3] for g in groups], [g[4] for g in groups], [g[5] for g in groups])
 
     # per-fix corrected values: bias removed from the vertical, azimuth referred to the combined vertical
     corr_up = up if bias is None else _normalise(up - bias[0] * x - bias[1] * y)
     c_lat, c_lon = lat_lon_deg(corr_up)
     c_az = azimuth_at_deg(x, np.repeat(u_vec[None, :], idx.size, axis=0))
     positions = []
-    for key, m, keep, u_p, _, _ in groups:
+    for (key, m, keep, u_p, _, _), (s_e, s_n) in zip(groups, scatter):
         p_lat, p_lon = lat_lon_deg(u_p[None, :])
-        a0 = circular_mean_deg(c_az[keep] - theta[idx][keep])
+        a0_fix = c_az[keep] - theta[idx][keep]
+        a0 = circular_mean_deg(a0_fix)
+        s_a = _std((a0_fix - a0 + 180.0) % 360.0 - 180.0) * 3600.0
         positions.append(PositionEstimate(float(key), int(keep.size), int(m.size - keep.size), float(p_lat[0]),
-                                          float(p_lon[0]), a0, circular_mean_deg(theta[idx][keep])))
+                                          float(p_lon[0]), a0, circular_mean_deg(theta[idx][keep]), (s_e, s_n, s_a)))
+    random_cov, birge = _random_cov(positions, design)
     az0 = circular_mean_deg([p.azimuth0_deg for p in positions])
     lat0, lon0 = (float(v[0]) for v in lat_lon_deg(u_vec[None, :]))
     xi, eta = float(dov_arcsec[0]), float(dov_arcsec[1])
@@ -368,12 +416,52 @@ def combine(lat_deg, lon_deg, az_deg, position_deg, turntable_deg=None, *, dov_a
     used[idx[used_local]] = True
     return Combined(lat0, lon0, az0, {"lat_deg": glat, "lon_deg": glon, "azimuth0_deg": gaz},
                     None if bias is None else (float(bias[0] / ARCSEC), float(bias[1] / ARCSEC)),
-                    positions, used, spread(c_lat), spread(c_lon), spread(c_az), (xi, eta))
+                    positions, used, spread(c_lat), spread(c_lon), spread(c_az), (xi, eta), random_cov, birge)
 
 
-def _solve_positions(ups, xs, ys) -> tuple[np.ndarray, np.ndarray | None]:
-    """Eq. (2) by least squares: the combined vertical (unit, ITRS) and the bias (rad, rho/tau),
-    or None for the bias when the positions cannot separate it (one position, or all axes alike)."""
+def _std(v: np.ndarray) -> float:
+    """Sample standard deviation (ddof 1); NaN for fewer than two values."""
+    return float(np.std(v, ddof=1)) if v.size >= 2 else math.nan
+
+
+def _scatter_arcsec(up: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """Standard deviations (arcsec) of plumb lines ``up`` (N, 3) east and north about ``centre``."""
+    e, n = (v[0] for v in east_north(centre[None, :]))
+    d = (up - centre) / ARCSEC
+    return _std(d @ e), _std(d @ n)
+
+
+def _random_cov(positions: list[PositionEstimate], design) -> tuple[np.ndarray, float]:
+    """The random covariance (3, 3, arcsec^2) of the combined (d_E, d_N, d_A) before the
+    systematics (field.uncertainty, item 1) and the Birge ratio of the positions' residuals
+    (NaN without spare equations). A position of one fix has no scatter: the largest of the
+    others' is taken for it (NaN when no position has two fixes)."""
+    sc = np.array([p.scatter_arcsec for p in positions], float)
+    fill = np.nanmax(sc, axis=0) if np.isfinite(sc).any() else np.full(3, np.nan)
+    sc = np.where(np.isfinite(sc), sc, fill)
+    n = np.array([max(p.n, 1) for p in positions], float)
+    var = sc ** 2 / n[:, None]                               # (P, 3)
+    cov = np.zeros((3, 3))
+    cov[2, 2] = var[:, 2].sum() / len(positions) ** 2
+    birge = math.nan
+    if design is None:
+        cov[:2, :2] = np.diag(var[0, :2]) if len(positions) == 1 else np.diag(var[:, :2].mean(0) / len(positions))
+        return cov, birge
+    a, resid = design
+    c = np.diag(var[:, :2].reshape(-1))
+    g = np.linalg.pinv(a)
+    cov[:2, :2] = (g @ c @ g.T)[:2, :2]
+    dof = a.shape[0] - a.shape[1]
+    if dof > 0 and np.all(np.diag(c) > 0):
+        birge = float(math.sqrt(np.sum(resid ** 2 / np.diag(c)) / dof))
+        cov[:2, :2] *= max(1.0, birge) ** 2
+    return cov, birge
+
+
+def _solve_positions(ups, xs, ys) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:
+    """Eq. (2) by least squares: the combined vertical (unit, ITRS), the bias (rad, rho/tau),
+    or None for the bias when the positions cannot separate it (one position, or all axes
+    alike), and (design matrix, residuals in arcsec) of the least squares (None without it)."""
     ups, xs, ys = np.array(ups), np.array(xs), np.array(ys)
     c = _normalise(ups.sum(axis=0))
     e_c, n_c = (v[0] for v in east_north(c[None, :]))
@@ -387,6 +475,7 @@ def _solve_positions(ups, xs, ys) -> tuple[np.ndarray, np.ndarray | None]:
     if p >= 2 and np.linalg.matrix_rank(a, tol=1e-3) == 4:
         sol = np.linalg.lstsq(a, yv.reshape(-1), rcond=None)[0]
         u, bias = sol[:2], sol[2:]
+        design = (a, (yv.reshape(-1) - a @ sol) / ARCSEC)
     else:
-        u, bias = yv.mean(axis=0), None
-    return _normalise(c + u[0] * e_c + u[1] * n_c), bias
+        u, bias, design = yv.mean(axis=0), None, None
+    return _normalise(c + u[0] * e_c + u[1] * n_c), bias, design

@@ -251,6 +251,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     corrected = {k: np.full(len(tab), np.nan) for k in raw}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
+        attach_session_sigma(comb, session)
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
              for a, b, c in zip(comb.corrected_lat_deg, comb.corrected_lon_deg, comb.corrected_az_deg)]
         g = np.array(g, float).reshape(-1, 3)
@@ -258,6 +259,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
                                    g[:, 0], g[:, 1], g[:, 2])
         out["corrected"] = _grouped(corrected, tab, comb.used)
         out["combined"] = {**comb.as_dict(), "errors": scorer.combined(comb)}
+        out["combined"]["normalised_errors"] = normalised_errors(comb, session)
         if session.truth and "inclinometer_bias_deg" in session.truth:
             nominal = _device_bias(session)
             true = session.truth["inclinometer_bias_deg"]
@@ -271,6 +273,42 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
         out["runs"] = meta_field["runs"]
     out["paper_field"] = PAPER_FIELD
     return out, tab, {"per_fix": raw, "corrected": corrected}
+
+
+def attach_session_sigma(comb, session: Session) -> None:
+    """Give the combined estimate its 1-sigma (:mod:`field.uncertainty`) from the session's
+    systematics; without a readable device file the estimate stays without one."""
+    from field.uncertainty import session_systematics
+
+    try:
+        syst = session_systematics(session)
+    except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
+        return
+    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+
+
+def normalised_errors(comb, session: Session) -> dict:
+    """The twin's true error of the combined estimate divided by its stated 1-sigma, signed,
+    per coordinate (astronomic and geodetic; empty without truth or sigma): what the honesty
+    check of docs/field.md averages over seeds."""
+    truth = session.truth or {}
+    if comb.sigma is None or "astronomic" not in truth or "site" not in truth:
+        return {}
+    from hil.metrics import signed_angle_deg
+
+    out = {}
+    for kind, (lat, lon, az), sig, (tlat, tlon, taz) in (
+            ("astronomic", (comb.lat_deg, comb.lon_deg, comb.azimuth0_deg), comb.sigma,
+             (truth["astronomic"]["lat_deg"], truth["astronomic"]["lon_deg"], truth.get("azimuth_deg"))),
+            ("geodetic", (comb.geodetic["lat_deg"], comb.geodetic["lon_deg"], comb.geodetic["azimuth0_deg"]),
+             comb.geodetic_sigma, (truth["site"]["lat_deg"], truth["site"]["lon_deg"],
+                                   truth.get("azimuth_geodetic_deg")))):
+        row = {"lat": (lat - tlat) * 3600.0 / sig["lat_arcsec"],
+               "lon": float(signed_angle_deg(lon, tlon)) * 3600.0 / sig["lon_arcsec"]}
+        if taz is not None:
+            row["azimuth0"] = float(signed_angle_deg(az, taz)) * 3600.0 / sig["azimuth_arcsec"]
+        out[kind] = row
+    return out
 
 
 def lateness_stats(values) -> dict:
