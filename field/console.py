@@ -66,6 +66,9 @@ def error_panel(stats) -> Panel:
     if c is not None:
         bias = c.get("bias_arcsec")
         t.add_row(f"combined ({c['positions']} pos.)", _f(c["position_m"], ".1f", " m"), _f(c["azimuth_arcsec"], ".2f", AS))
+        sig = c.get("sigma")
+        if sig:
+            t.add_row("combined 1-sigma", _f(sig["position_m"], ".1f", " m"), _f(sig["azimuth_arcsec"], ".2f", AS))
         if bias is not None:
             t.add_row("bias estimate", f"rho {bias[0]:+.2f}\"", f"tau {bias[1]:+.2f}\"")
     lat = [x for x in stats.lateness if math.isfinite(x)]

@@ -86,6 +86,8 @@ def scalar_values(line: dict, rec: dict, row: dict) -> dict[str, float]:
         for key, ent in (("position_m", "errors/position_m"), ("azimuth_arcsec", "errors/azimuth_arcsec")):
             if row.get(key) is not None and math.isfinite(row[key]):
                 out[ent] = row[key]
+        for key, value in (row.get("combined_sigma") or {}).items():  # the combined estimate's 1-sigma, when recomputed
+            out[f"combined/sigma/{key}"] = value
     tilt = line.get("tilt_deg")
     if tilt is not None:
         out["sensors/tilt/rho_deg"], out["sensors/tilt/tau_deg"] = tilt[0], tilt[1]

@@ -935,6 +935,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     truth = session.truth if state is not None else truth  # what the live figures are scored against
     stats = summ.RunningStats(site, reference, devices=[d.name for d in devices.instruments()],
                               scorer=Scorer.for_run(site, reference, truth))
+    stats.systematics = summ.live_systematics(out)
     view = view or _NullView()
     stop = threading.Event()
     q: queue.Queue = queue.Queue(maxsize=config.queue_samples)

@@ -287,6 +287,17 @@ def attach_session_sigma(comb, session: Session) -> None:
     comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
 
 
+def live_systematics(folder):
+    """The systematics (:func:`field.uncertainty.session_systematics`) of the session being
+    written in ``folder``, for the live view's sigma; None when they cannot be read."""
+    from field.uncertainty import session_systematics
+
+    try:
+        return session_systematics(Session(folder))
+    except Exception:  # noqa: BLE001 -- the live view then shows no sigma; the summary says why
+        return None
+
+
 def normalised_errors(comb, session: Session) -> dict:
     """The twin's true error of the combined estimate divided by its stated 1-sigma, signed,
     per coordinate (astronomic and geodetic; empty without truth or sigma): what the honesty
@@ -442,6 +453,20 @@ def format_table(s: dict) -> str:
         g = c["geodetic"]
         lines.append(f"  geodetic lat {g['lat_deg']:.7f} deg  lon {g['lon_deg']:.7f} deg  azimuth of X_B at "
                      f"turntable 0 {g['azimuth0_deg']:.6f} deg  ({c['fixes_used']} fixes)")
+        sg, sa = c["geodetic"].get("sigma"), c["astronomic"].get("sigma")
+        if sg:
+            lines.append(f"  1-sigma geodetic: lat {sg['lat_m']:.1f} m ({sg['lat_arcsec']:.2f}\"), lon {sg['lon_m']:.1f} m "
+                         f"({sg['lon_arcsec']:.2f}\"), azimuth {sg['azimuth_arcsec']:.2f}\"; astronomic: lat "
+                         f"{sa['lat_m']:.1f} m, lon {sa['lon_m']:.1f} m, azimuth {sa['azimuth_arcsec']:.2f}\"")
+            u = c["uncertainty"]
+            lines.append(f"  (fixes' scatter, Birge ratio {u['birge_ratio']:.2f}; calibration from the "
+                         f"{u['systematics']['calibration_arcsec']['source']}; docs/field.md)")
+            for p in c["positions"]:
+                ps = p.get("sigma")
+                if ps:
+                    lines.append(f"    turntable {p['angle_deg']:g} deg: {p['n']} fixes, 1-sigma of the mean lat "
+                                 f"{ps['lat_arcsec']:.2f}\" lon {ps['lon_arcsec']:.2f}\" azimuth {ps['azimuth_arcsec']:.2f}\" "
+                                 "(plus the inclinometer bias it holds)")
         if "geodetic_position_m" in e:
             lines.append(f"  position error {e['geodetic_position_m']:.1f} m "
                          f"(astronomic {e['astronomic_position_m']:.1f} m)")
@@ -612,6 +637,7 @@ class RunningStats:
         self.reconnects: Counter = Counter()
         self.devices = list(devices or [])
         self.lateness: list[float] = []
+        self.systematics = None  # field.uncertainty.Systematics: the combined estimate then has a sigma
 
     def update(self, line: dict, fix) -> dict:
         """Take one sample; returns its errors {position_m, azimuth_arcsec} (:meth:`Scorer.one`)."""
@@ -635,6 +661,9 @@ class RunningStats:
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
             if self.solved % self.combine_every == 0:
                 self._combine()
+                sig = (self.combined or {}).get("sigma")
+                if sig:
+                    row = {**row, "combined_sigma": {k: sig[k] for k in ("lat_m", "lon_m", "azimuth_arcsec")}}
         return row
 
     def _combine(self) -> None:
@@ -643,11 +672,13 @@ class RunningStats:
         a = np.array(self._astro, float)
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
+        if self.systematics is not None:
+            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0))
         err = self.scorer.combined(comb)
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
                          "bias_arcsec": comb.bias_arcsec,
-                         "positions": len(comb.positions)}
+                         "positions": len(comb.positions), "sigma": comb.geodetic_sigma}
 
     def running(self) -> dict:
         """Eq. 15 (M, MS) of the per-fix errors so far."""

@@ -479,6 +479,10 @@ class SessionWriter:
                     write_atomic(dest, read_regular(src, MAX_DEVICE_BYTES, "device file"), "could not copy the device file")
             else:
                 return None
+            fit = None if device_file is None else Path(device_file).with_name(Path(device_file).stem + ".fit.json")
+            if fit is not None and fit.is_file():  # the calibration's covariance, for the result's 1-sigma
+                write_atomic(self.folder / "device.fit.json", read_regular(fit, 1 << 30, "calibration fit archive"),
+                             "could not copy the calibration fit archive")
         except OSError as exc:
             raise exc if isinstance(exc, WriteError) else WriteError("could not write the device file", dest, exc) from None
         return DEVICE_TOML
