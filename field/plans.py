@@ -450,11 +450,16 @@ def _random_cov(positions: list[PositionEstimate], design) -> tuple[np.ndarray, 
     a, resid = design
     c = np.diag(var[:, :2].reshape(-1))
     g = np.linalg.pinv(a)
-    cov[:2, :2] = (g @ c @ g.T)[:2, :2]
     dof = a.shape[0] - a.shape[1]
     if dof > 0 and np.all(np.diag(c) > 0):
         birge = float(math.sqrt(np.sum(resid ** 2 / np.diag(c)) / dof))
-        cov[:2, :2] *= max(1.0, birge) ** 2
+        # what the positions disagree by beyond their fixes' scatter: an error of each position's
+        # own (method of moments, E[r.r] = tr((I - H)(C + tau^2 I)), tr(I - H) = dof), inflated
+        # by the Student factor dof / (dof - 2) for a variance estimated from dof residuals
+        leave = np.eye(a.shape[0]) - a @ g
+        tau2 = max(0.0, (float(resid @ resid) - float(np.trace(leave @ c))) / dof)
+        c = c + np.eye(a.shape[0]) * tau2 * (dof / (dof - 2.0) if dof > 2 else 3.0)
+    cov[:2, :2] = (g @ c @ g.T)[:2, :2]
     return cov, birge
 
 
