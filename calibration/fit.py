@@ -346,6 +346,7 @@ def _shared_summary(values, cov, g, names, data, opts) -> dict:
             "positions": int(g["positions"]), "tilt_reading_sigma_arcsec": float(g["tilt_sigma"] / ARCSEC),
             "tilt_readings_used": int(np.sum(g["tilt_used"])), "axis_conditioning": float(g["axis_conditioning"]),
             "reference_azimuth_deg": None if not data.reference else data.reference.get("azimuth_deg"),
+            "reference_sigma_arcsec": None if not data.reference else data.reference.get("sigma_arcsec"),
             "gauge": g["gauge"], "bias_fitted": not opts.fix_bias}
 
 

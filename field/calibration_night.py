@@ -107,6 +107,7 @@ def surveyed_reference(twin, seed: int, sigma_arcsec: float = REFERENCE_SIGMA_AR
     error = float(np.random.default_rng([seed, NIGHT_SEED_OFFSET, 1]).normal(0.0, sigma_arcsec)) if sigma_arcsec else 0.0
     ref = dict(twin.reference_info())
     ref["azimuth_deg"] = (ref["azimuth_deg"] + error / 3600.0) % 360.0
+    ref["sigma_arcsec"] = float(sigma_arcsec)  # the survey's stated 1-sigma (field.uncertainty uses it)
     return ref, error
 
 

@@ -20,7 +20,9 @@ Three kinds of error, added as covariances (docs/field.md, "The combined estimat
    * the calibration: the device's parameter covariance (the fit archive's, else the budget's
      ``device.*`` sizes) propagated to the body rotation w that the solver sees
      (:func:`field.runner.calibration_tilt_arcsec`: an equivalent inclinometer bias
-     (b_rho, b_tau) and an azimuth turn d_A) by a numerical Jacobian;
+     (b_rho, b_tau) and an azimuth turn d_A) by a numerical Jacobian; and the stated 1-sigma
+     of the reference azimuth a "reference"-gauge calibration was tied to (the archive's
+     ``shared.reference_sigma_arcsec``): its survey error turns every azimuth;
    * the inclinometer bias (the budget's ``tilt.bias``) and the refraction model error
      (``refraction.model``, which lifts every star towards the zenith: a body-fixed tilt for a
      level head). Both turn with the table, as do the calibration's b_rho, b_tau: a plan of
@@ -116,21 +118,24 @@ def budget_camera_cov(device, budget) -> np.ndarray:
     return np.diag(var)
 
 
-def archive_camera_cov(fit_path, device) -> np.ndarray | None:
+def archive_camera_cov(fit_path, device) -> tuple[np.ndarray | None, float]:
     """The cameras' parameter covariance of a calibration fit archive (None if unreadable or
-    not for these cameras)."""
+    not for these cameras) and the stated 1-sigma (arcsec) of the reference azimuth its gauge
+    was tied to (0 when the archive does not say)."""
     try:
         data = json.loads(Path(fit_path).read_text(encoding="utf-8"))
         names, cov = data["names"], np.asarray(data["covariance"], float)
     except (OSError, ValueError, KeyError, TypeError):
-        return None
+        return None, 0.0
     from calibration.model import CAMERA_PARAMS
 
     want = [f"{c.name}.{p}" for c in device.cameras for p in CAMERA_PARAMS]
     if names[: len(want)] != want:
-        return None
+        return None, 0.0
     n = len(want)
-    return np.nan_to_num(cov[:n, :n])
+    ref = (data.get("shared") or {}).get("reference_sigma_arcsec")
+    ref = float(ref) if isinstance(ref, (int, float)) and data.get("gauge") == "reference" else 0.0
+    return np.nan_to_num(cov[:n, :n]), ref
 
 
 def session_systematics(session, budget=None) -> Systematics:
@@ -150,14 +155,16 @@ def session_systematics(session, budget=None) -> Systematics:
                 path = None
         budget = load_budget(path)
     device = session.device()
-    cov, source = None, "budget device.* (no calibration fit archive)"
+    cov, ref_sigma, source = None, 0.0, "budget device.* (no calibration fit archive)"
     dev_path = session.device_path()
     if dev_path is not None and fit_archive_path(dev_path).is_file():
-        cov = archive_camera_cov(fit_archive_path(dev_path), device)
+        cov, ref_sigma = archive_camera_cov(fit_archive_path(dev_path), device)
         source = "calibration fit archive" if cov is not None else source
     if cov is None:
         cov = budget_camera_cov(device, budget)
-    return Systematics(calibration_effect_cov(device, cov), source, budget["tilt.bias"].expected_std,
+    effect = calibration_effect_cov(device, cov)
+    effect[2, 2] += ref_sigma ** 2   # the gauge's reference azimuth: its survey error is in every azimuth
+    return Systematics(effect, source, budget["tilt.bias"].expected_std,
                        budget["refraction.model"].expected_std,
                        (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])))
 
