@@ -260,6 +260,9 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
         out["corrected"] = _grouped(corrected, tab, comb.used)
         out["combined"] = {**comb.as_dict(), "errors": scorer.combined(comb)}
         out["combined"]["normalised_errors"] = normalised_errors(comb, session)
+        dov = measured_deflection(comb, session)
+        if dov:
+            out["combined"]["deflection_measured"] = dov
         if session.truth and "inclinometer_bias_deg" in session.truth:
             nominal = _device_bias(session)
             true = session.truth["inclinometer_bias_deg"]
@@ -285,6 +288,32 @@ def attach_session_sigma(comb, session: Session) -> None:
     except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
         return
     comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+
+
+def measured_deflection(comb, session: Session) -> dict:
+    """The deflection of the vertical the combined astronomic estimate measures at the session's
+    geodetic site (:func:`hil.dov.measured_deflection_arcsec`, arcsec, north and east positive),
+    its 1-sigma (the astronomic estimate's own: no deflection data in it), the deflection data
+    of the session (the model) and measured minus model; on a twin also measured minus the
+    true deflection over its sigma. Empty without a site or a sigma."""
+    from hil.dov import measured_deflection_arcsec
+
+    site = session.site or {}
+    if comb.sigma is None or site.get("lat_deg") is None or site.get("lon_deg") is None:
+        return {}
+    xi, eta = measured_deflection_arcsec(comb.lat_deg, comb.lon_deg, site["lat_deg"], site["lon_deg"])
+    s_xi = comb.sigma["lat_arcsec"]
+    s_eta = comb.sigma["lon_arcsec"] * math.cos(math.radians(site["lat_deg"]))
+    out = {"xi_arcsec": xi, "eta_arcsec": eta, "sigma_xi_arcsec": s_xi, "sigma_eta_arcsec": s_eta}
+    model = site.get("dov_arcsec")
+    if model is not None:
+        out["model_arcsec"] = list(model)
+        out["measured_minus_model_arcsec"] = [xi - model[0], eta - model[1]]
+    true = ((session.truth or {}).get("site") or {}).get("dov_arcsec")
+    if true is not None:
+        out["true_arcsec"] = list(true)
+        out["normalised_error"] = [(xi - true[0]) / s_xi, (eta - true[1]) / s_eta]
+    return out
 
 
 def live_systematics(folder):
@@ -467,6 +496,13 @@ def format_table(s: dict) -> str:
                     lines.append(f"    turntable {p['angle_deg']:g} deg: {p['n']} fixes, 1-sigma of the mean lat "
                                  f"{ps['lat_arcsec']:.2f}\" lon {ps['lon_arcsec']:.2f}\" azimuth {ps['azimuth_arcsec']:.2f}\" "
                                  "(plus the inclinometer bias it holds)")
+        d = c.get("deflection_measured")
+        if d:
+            lines.append(f"  deflection of the vertical measured at the site: xi {d['xi_arcsec']:+.2f}\" +- "
+                         f"{d['sigma_xi_arcsec']:.2f}\", eta {d['eta_arcsec']:+.2f}\" +- {d['sigma_eta_arcsec']:.2f}\""
+                         + (f"; minus the deflection data ({d['model_arcsec'][0]:+.2f}\", {d['model_arcsec'][1]:+.2f}\"): "
+                            f"{d['measured_minus_model_arcsec'][0]:+.2f}\", {d['measured_minus_model_arcsec'][1]:+.2f}\""
+                            if "model_arcsec" in d else ""))
         if "geodetic_position_m" in e:
             lines.append(f"  position error {e['geodetic_position_m']:.1f} m "
                          f"(astronomic {e['astronomic_position_m']:.1f} m)")

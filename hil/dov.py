@@ -127,6 +127,16 @@ def geodetic_to_astronomic(lat_deg, lon_deg, az_deg, xi_arcsec, eta_arcsec, *, w
     return _out(big_phi), _out(big_lam), _out(az)
 
 
+def measured_deflection_arcsec(astro_lat_deg, astro_lon_deg, lat_deg, lon_deg):
+    """The deflection of the vertical that an astronomic position (Phi, Lambda) measures at a
+    point of known geodetic (phi, lambda), degrees in: eqs. 11-12 solved for it,
+    ``xi = Phi - phi`` and ``eta = (Lambda - lambda) cos(phi)``, arcsec (north and east
+    positive; the longitude difference wrapped into [-180, 180))."""
+    dlam = (np.asarray(astro_lon_deg, float) - np.asarray(lon_deg, float) + 180.0) % 360.0 - 180.0
+    xi = (np.asarray(astro_lat_deg, float) - np.asarray(lat_deg, float)) * 3600.0
+    return _out(xi), _out(dlam * 3600.0 * np.cos(np.radians(lat_deg)))
+
+
 def astronomic_to_geodetic_rad(lat, lon, az, xi_arcsec, eta_arcsec):
     """Eqs. 11-12 on arrays in radians (deflection in arcsec), for the Monte Carlo: phi = Phi -
     xi, lambda = Lambda - eta / cos(phi), A_geodetic = A - eta tan(phi); longitude wrapped into
