@@ -69,6 +69,10 @@ def error_panel(stats) -> Panel:
         sig = c.get("sigma")
         if sig:
             t.add_row("combined 1-sigma", _f(sig["position_m"], ".1f", " m"), _f(sig["azimuth_arcsec"], ".2f", AS))
+        dov = c.get("deflection")
+        if dov:
+            t.add_row("deflection measured", f"xi {dov['xi_arcsec']:+.2f}\" +- {dov['sigma_xi_arcsec']:.2f}\"",
+                      f"eta {dov['eta_arcsec']:+.2f}\" +- {dov['sigma_eta_arcsec']:.2f}\"")
         if bias is not None:
             t.add_row("bias estimate", f"rho {bias[0]:+.2f}\"", f"tau {bias[1]:+.2f}\"")
     lat = [x for x in stats.lateness if math.isfinite(x)]

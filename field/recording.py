@@ -88,6 +88,8 @@ def scalar_values(line: dict, rec: dict, row: dict) -> dict[str, float]:
                 out[ent] = row[key]
         for key, value in (row.get("combined_sigma") or {}).items():  # the combined estimate's 1-sigma, when recomputed
             out[f"combined/sigma/{key}"] = value
+        for key, value in (row.get("combined_deflection") or {}).items():  # measured deflection, arcsec
+            out[f"combined/deflection/{key}"] = value
     tilt = line.get("tilt_deg")
     if tilt is not None:
         out["sensors/tilt/rho_deg"], out["sensors/tilt/tau_deg"] = tilt[0], tilt[1]

@@ -296,15 +296,11 @@ def measured_deflection(comb, session: Session) -> dict:
     its 1-sigma (the astronomic estimate's own: no deflection data in it), the deflection data
     of the session (the model) and measured minus model; on a twin also measured minus the
     true deflection over its sigma. Empty without a site or a sigma."""
-    from hil.dov import measured_deflection_arcsec
-
     site = session.site or {}
-    if comb.sigma is None or site.get("lat_deg") is None or site.get("lon_deg") is None:
+    out = _live_deflection(comb, site)
+    if out is None:
         return {}
-    xi, eta = measured_deflection_arcsec(comb.lat_deg, comb.lon_deg, site["lat_deg"], site["lon_deg"])
-    s_xi = comb.sigma["lat_arcsec"]
-    s_eta = comb.sigma["lon_arcsec"] * math.cos(math.radians(site["lat_deg"]))
-    out = {"xi_arcsec": xi, "eta_arcsec": eta, "sigma_xi_arcsec": s_xi, "sigma_eta_arcsec": s_eta}
+    xi, eta, s_xi, s_eta = (out[k] for k in ("xi_arcsec", "eta_arcsec", "sigma_xi_arcsec", "sigma_eta_arcsec"))
     model = site.get("dov_arcsec")
     if model is not None:
         out["model_arcsec"] = list(model)
@@ -314,6 +310,19 @@ def measured_deflection(comb, session: Session) -> dict:
         out["true_arcsec"] = list(true)
         out["normalised_error"] = [(xi - true[0]) / s_xi, (eta - true[1]) / s_eta]
     return out
+
+
+def _live_deflection(comb, site: dict | None) -> dict | None:
+    """The measured deflection (xi, eta and their sigma, arcsec) of a running combined estimate
+    at the site (:func:`hil.dov.measured_deflection_arcsec`); None without a site or sigma."""
+    from hil.dov import measured_deflection_arcsec
+
+    site = site or {}
+    if comb.sigma is None or site.get("lat_deg") is None or site.get("lon_deg") is None:
+        return None
+    xi, eta = measured_deflection_arcsec(comb.lat_deg, comb.lon_deg, site["lat_deg"], site["lon_deg"])
+    return {"xi_arcsec": xi, "eta_arcsec": eta, "sigma_xi_arcsec": comb.sigma["lat_arcsec"],
+            "sigma_eta_arcsec": comb.sigma["lon_arcsec"] * math.cos(math.radians(site["lat_deg"]))}
 
 
 def live_systematics(folder):
@@ -700,6 +709,8 @@ class RunningStats:
                 sig = (self.combined or {}).get("sigma")
                 if sig:
                     row = {**row, "combined_sigma": {k: sig[k] for k in ("lat_m", "lon_m", "azimuth_arcsec")}}
+                if (self.combined or {}).get("deflection"):
+                    row = {**row, "combined_deflection": self.combined["deflection"]}
         return row
 
     def _combine(self) -> None:
@@ -714,7 +725,8 @@ class RunningStats:
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
                          "bias_arcsec": comb.bias_arcsec,
-                         "positions": len(comb.positions), "sigma": comb.geodetic_sigma}
+                         "positions": len(comb.positions), "sigma": comb.geodetic_sigma,
+                         "deflection": _live_deflection(comb, self.site)}
 
     def running(self) -> dict:
         """Eq. 15 (M, MS) of the per-fix errors so far."""

@@ -410,3 +410,20 @@ def report(
         _fail(exc)
     _print_summary(summary, json_out)
     raise typer.Exit(code)
+
+
+@field_app.command("stations")
+def stations(
+    folders: list[Path] = typer.Argument(..., help="Session folders, one station each."),
+    out: Path = typer.Option(..., "--out", help="Folder for stations.csv, stations.geojson and stations.png."),
+):
+    """Collect the measured deflections of the vertical of many sessions into one table (CSV,
+    GeoJSON) and a map of the deflection vectors (docs/astrogeodetic.md)."""
+    from field.stations import StationError, write_stations
+
+    try:
+        paths = write_stations(folders, out)
+    except (StationError, HilError, ValueError, FileNotFoundError) as exc:
+        _fail(exc)
+    for kind, p in paths.items():
+        console.print(f"{kind}: {p}", highlight=False)

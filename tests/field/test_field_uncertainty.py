@@ -49,3 +49,15 @@ def test_combined_sigma_is_honest_on_its_error_model(per_position):
     std = np.std(np.array(ratios), axis=0, ddof=1)
     band = 4.0 / math.sqrt(2.0 * (len(ratios) - 1))
     assert np.all(np.abs(std - 1.0) < band), std
+
+
+@pytest.mark.parametrize("lat", [-60.0, 0.0, 43.8, 80.0])
+def test_measured_deflection_inverts_eqs_11_12(lat):
+    """xi = Phi - phi, eta = (Lambda - lambda) cos phi recovers the deflection that
+    geodetic_to_astronomic applied (to 1e-6", far above the float rounding of degrees), signs north/east."""
+    from hil.dov import geodetic_to_astronomic, measured_deflection_arcsec
+
+    for xi, eta in ((3.2, -7.5), (-12.0, 0.4)):
+        big_phi, big_lam, _ = geodetic_to_astronomic(lat, 179.9999, 10.0, xi, eta)
+        got = measured_deflection_arcsec(big_phi, big_lam, lat, 179.9999)
+        assert got == pytest.approx((xi, eta), abs=1e-6)
