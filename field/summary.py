@@ -251,6 +251,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     corrected = {k: np.full(len(tab), np.nan) for k in raw}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
+        attach_session_sigma(comb, session)
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
              for a, b, c in zip(comb.corrected_lat_deg, comb.corrected_lon_deg, comb.corrected_az_deg)]
         g = np.array(g, float).reshape(-1, 3)
@@ -258,6 +259,10 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
                                    g[:, 0], g[:, 1], g[:, 2])
         out["corrected"] = _grouped(corrected, tab, comb.used)
         out["combined"] = {**comb.as_dict(), "errors": scorer.combined(comb)}
+        out["combined"]["normalised_errors"] = normalised_errors(comb, session)
+        dov = measured_deflection(comb, session)
+        if dov:
+            out["combined"]["deflection_measured"] = dov
         if session.truth and "inclinometer_bias_deg" in session.truth:
             nominal = _device_bias(session)
             true = session.truth["inclinometer_bias_deg"]
@@ -271,6 +276,88 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
         out["runs"] = meta_field["runs"]
     out["paper_field"] = PAPER_FIELD
     return out, tab, {"per_fix": raw, "corrected": corrected}
+
+
+def attach_session_sigma(comb, session: Session) -> None:
+    """Give the combined estimate its 1-sigma (:mod:`field.uncertainty`) from the session's
+    systematics; without a readable device file the estimate stays without one."""
+    from field.uncertainty import session_systematics
+
+    try:
+        syst = session_systematics(session)
+    except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
+        return
+    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+
+
+def measured_deflection(comb, session: Session) -> dict:
+    """The deflection of the vertical the combined astronomic estimate measures at the session's
+    geodetic site (:func:`hil.dov.measured_deflection_arcsec`, arcsec, north and east positive),
+    its 1-sigma (the astronomic estimate's own: no deflection data in it), the deflection data
+    of the session (the model) and measured minus model; on a twin also measured minus the
+    true deflection over its sigma. Empty without a site or a sigma."""
+    site = session.site or {}
+    out = _live_deflection(comb, site)
+    if out is None:
+        return {}
+    xi, eta, s_xi, s_eta = (out[k] for k in ("xi_arcsec", "eta_arcsec", "sigma_xi_arcsec", "sigma_eta_arcsec"))
+    model = site.get("dov_arcsec")
+    if model is not None:
+        out["model_arcsec"] = list(model)
+        out["measured_minus_model_arcsec"] = [xi - model[0], eta - model[1]]
+    true = ((session.truth or {}).get("site") or {}).get("dov_arcsec")
+    if true is not None:
+        out["true_arcsec"] = list(true)
+        out["normalised_error"] = [(xi - true[0]) / s_xi, (eta - true[1]) / s_eta]
+    return out
+
+
+def _live_deflection(comb, site: dict | None) -> dict | None:
+    """The measured deflection (xi, eta and their sigma, arcsec) of a running combined estimate
+    at the site (:func:`hil.dov.measured_deflection_arcsec`); None without a site or sigma."""
+    from hil.dov import measured_deflection_arcsec
+
+    site = site or {}
+    if comb.sigma is None or site.get("lat_deg") is None or site.get("lon_deg") is None:
+        return None
+    xi, eta = measured_deflection_arcsec(comb.lat_deg, comb.lon_deg, site["lat_deg"], site["lon_deg"])
+    return {"xi_arcsec": xi, "eta_arcsec": eta, "sigma_xi_arcsec": comb.sigma["lat_arcsec"],
+            "sigma_eta_arcsec": comb.sigma["lon_arcsec"] * math.cos(math.radians(site["lat_deg"]))}
+
+
+def live_systematics(folder):
+    """The systematics (:func:`field.uncertainty.session_systematics`) of the session being
+    written in ``folder``, for the live view's sigma; None when they cannot be read."""
+    from field.uncertainty import session_systematics
+
+    try:
+        return session_systematics(Session(folder))
+    except Exception:  # noqa: BLE001 -- the live view then shows no sigma; the summary says why
+        return None
+
+
+def normalised_errors(comb, session: Session) -> dict:
+    """The twin's true error of the combined estimate divided by its stated 1-sigma, signed,
+    per coordinate (astronomic and geodetic; empty without truth or sigma): what the honesty
+    check of docs/field.md averages over seeds."""
+    truth = session.truth or {}
+    if comb.sigma is None or "astronomic" not in truth or "site" not in truth:
+        return {}
+    from hil.metrics import signed_angle_deg
+
+    out = {}
+    for kind, (lat, lon, az), sig, (tlat, tlon, taz) in (
+            ("astronomic", (comb.lat_deg, comb.lon_deg, comb.azimuth0_deg), comb.sigma,
+             (truth["astronomic"]["lat_deg"], truth["astronomic"]["lon_deg"], truth.get("azimuth_deg"))),
+            ("geodetic", (comb.geodetic["lat_deg"], comb.geodetic["lon_deg"], comb.geodetic["azimuth0_deg"]),
+             comb.geodetic_sigma, (truth["site"]["lat_deg"], truth["site"]["lon_deg"],
+                                   truth.get("azimuth_geodetic_deg")))):
+        row = {"lat": (lat - tlat) * 3600.0 / sig["lat_arcsec"],
+               "lon": float(signed_angle_deg(lon, tlon)) * 3600.0 / sig["lon_arcsec"]}
+        if taz is not None:
+            row["azimuth0"] = float(signed_angle_deg(az, taz)) * 3600.0 / sig["azimuth_arcsec"]
+        out[kind] = row
+    return out
 
 
 def lateness_stats(values) -> dict:
@@ -404,6 +491,27 @@ def format_table(s: dict) -> str:
         g = c["geodetic"]
         lines.append(f"  geodetic lat {g['lat_deg']:.7f} deg  lon {g['lon_deg']:.7f} deg  azimuth of X_B at "
                      f"turntable 0 {g['azimuth0_deg']:.6f} deg  ({c['fixes_used']} fixes)")
+        sg, sa = c["geodetic"].get("sigma"), c["astronomic"].get("sigma")
+        if sg:
+            lines.append(f"  1-sigma geodetic: lat {sg['lat_m']:.1f} m ({sg['lat_arcsec']:.2f}\"), lon {sg['lon_m']:.1f} m "
+                         f"({sg['lon_arcsec']:.2f}\"), azimuth {sg['azimuth_arcsec']:.2f}\"; astronomic: lat "
+                         f"{sa['lat_m']:.1f} m, lon {sa['lon_m']:.1f} m, azimuth {sa['azimuth_arcsec']:.2f}\"")
+            u = c["uncertainty"]
+            lines.append(f"  (fixes' scatter, Birge ratio {u['birge_ratio']:.2f}; calibration from the "
+                         f"{u['systematics']['calibration_arcsec']['source']}; docs/field.md)")
+            for p in c["positions"]:
+                ps = p.get("sigma")
+                if ps:
+                    lines.append(f"    turntable {p['angle_deg']:g} deg: {p['n']} fixes, 1-sigma of the mean lat "
+                                 f"{ps['lat_arcsec']:.2f}\" lon {ps['lon_arcsec']:.2f}\" azimuth {ps['azimuth_arcsec']:.2f}\" "
+                                 "(plus the inclinometer bias it holds)")
+        d = c.get("deflection_measured")
+        if d:
+            lines.append(f"  deflection of the vertical measured at the site: xi {d['xi_arcsec']:+.2f}\" +- "
+                         f"{d['sigma_xi_arcsec']:.2f}\", eta {d['eta_arcsec']:+.2f}\" +- {d['sigma_eta_arcsec']:.2f}\""
+                         + (f"; minus the deflection data ({d['model_arcsec'][0]:+.2f}\", {d['model_arcsec'][1]:+.2f}\"): "
+                            f"{d['measured_minus_model_arcsec'][0]:+.2f}\", {d['measured_minus_model_arcsec'][1]:+.2f}\""
+                            if "model_arcsec" in d else ""))
         if "geodetic_position_m" in e:
             lines.append(f"  position error {e['geodetic_position_m']:.1f} m "
                          f"(astronomic {e['astronomic_position_m']:.1f} m)")
@@ -574,6 +682,7 @@ class RunningStats:
         self.reconnects: Counter = Counter()
         self.devices = list(devices or [])
         self.lateness: list[float] = []
+        self.systematics = None  # field.uncertainty.Systematics: the combined estimate then has a sigma
 
     def update(self, line: dict, fix) -> dict:
         """Take one sample; returns its errors {position_m, azimuth_arcsec} (:meth:`Scorer.one`)."""
@@ -597,6 +706,11 @@ class RunningStats:
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
             if self.solved % self.combine_every == 0:
                 self._combine()
+                sig = (self.combined or {}).get("sigma")
+                if sig:
+                    row = {**row, "combined_sigma": {k: sig[k] for k in ("lat_m", "lon_m", "azimuth_arcsec")}}
+                if (self.combined or {}).get("deflection"):
+                    row = {**row, "combined_deflection": self.combined["deflection"]}
         return row
 
     def _combine(self) -> None:
@@ -605,11 +719,14 @@ class RunningStats:
         a = np.array(self._astro, float)
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
+        if self.systematics is not None:
+            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0))
         err = self.scorer.combined(comb)
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
                          "bias_arcsec": comb.bias_arcsec,
-                         "positions": len(comb.positions)}
+                         "positions": len(comb.positions), "sigma": comb.geodetic_sigma,
+                         "deflection": _live_deflection(comb, self.site)}
 
     def running(self) -> dict:
         """Eq. 15 (M, MS) of the per-fix errors so far."""
