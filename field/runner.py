@@ -72,6 +72,7 @@ from hil.resolve import Resolver, site_solver, solve_recorded
 from hil.score import Scorer
 from field.summary import lateness_stats, lost_reason
 from hil.solve import Fix, Solver
+from hil.stamps import encode_stamps
 from hil.units import ARCSEC
 
 FIXES = "fixes.jsonl"
@@ -177,6 +178,12 @@ def field_twin(seed: int = 1, *, device=None, budget=None, clock: str = "fast", 
 
 
 # ---------------------------------------------------------------------------- settings
+#: Frame-retention policies (RunConfig.frames) and the default full-frame interval of "stamps"
+#: (docs/formats.md "Frame retention": 3 full frames every 60 samples add ~25 kB a sample).
+FRAME_POLICIES = ("full", "stamps", "none")
+FULL_EVERY = 60
+
+
 @dataclass
 class RunConfig:
     """How a session runs.
@@ -186,7 +193,10 @@ class RunConfig:
     tilt_reads: inclinometer readings averaged per sample; frame_png: how frame files are
     compressed, "rle" (lossless, 1.7 MB a sample; a 1000-sample twin run as fast as possible took
     56 s with it) or "stored" (4.7 MB a sample), :func:`hil.session.encode_png`; None: "rle";
-    frame_every: log every N-th
+    frames: the frame-retention policy (:data:`FRAME_POLICIES`, docs/formats.md "Frame
+    retention"): "full" every frame as PNG; "stamps" (the default) the tracking windows' stamps
+    (:mod:`hil.stamps`) and every ``full_every``-th sample, and every sample not solved by
+    tracking, in full; "none" no frames (the fix records keep the centroids). frame_every: log every N-th
     sample's frames to the recording (0: none; 1: all); jpeg_quality: of the recorded frames;
     recording: write session.rrd; reserve_bytes: free space kept on the disk (the run stops
     before going below it); queue_samples: samples in flight between threads;
@@ -198,6 +208,8 @@ class RunConfig:
     plan: object = None
     tilt_reads: int = 10
     frame_png: str | None = None
+    frames: str = "stamps"
+    full_every: int = FULL_EVERY
     frame_every: int = 10
     jpeg_quality: int = 75
     recording: bool = True
@@ -222,6 +234,10 @@ class RunConfig:
             raise ValueError(f"jpeg_quality must be an integer in [1, 100], got {self.jpeg_quality!r}")
         if self.frame_png is not None and self.frame_png not in PNG_MODES:
             raise ValueError(f"frame_png must be one of {PNG_MODES} or None, got {self.frame_png!r}")
+        if self.frames not in FRAME_POLICIES:
+            raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {self.frames!r}")
+        if not (isinstance(self.full_every, int) and not isinstance(self.full_every, bool) and self.full_every >= 1):
+            raise ValueError(f"full_every must be an integer >= 1, got {self.full_every!r}")
         if not (isinstance(self.queue_samples, int) and self.queue_samples >= 1):
             raise ValueError(f"queue_samples must be an integer >= 1, got {self.queue_samples!r}")
 
@@ -289,16 +305,20 @@ class RunResult:
 
 
 # ----------------------------------------------------------------------------- preflight
-def estimate_bytes(device: Device, samples: int, png: str = "rle") -> int:
+def estimate_bytes(device: Device, samples: int, png: str = "rle", frames: str = "full",
+                   full_every: int = FULL_EVERY) -> int:
     """Disk needed by ``samples`` samples (bytes): 16-bit frames ("stored": their raw size;
     "rle": half of it, the worst seen on star frames, typical 0.36), plus 8 kB of lines and fix
-    records a sample."""
-    frame = sum(c.width * c.height * 2 for c in device.cameras)
-    return int(samples * ((1.0 if png == "stored" else 0.5) * frame + 8192))
+    records a sample; "stamps": 200 kB of stamps a sample (measured 120 kB, benchmarks/storage.py)
+    and the full frames of every ``full_every``-th sample; "none": the 8 kB only."""
+    frame = sum(c.width * c.height * 2 for c in device.cameras) * (1.0 if png == "stored" else 0.5)
+    per = {"full": frame, "stamps": 200e3 + frame / full_every, "none": 0.0}[frames]
+    return int(samples * (per + 8192))
 
 
 def check_output(out: Path, device: Device, samples: int, *, reserve_bytes: int, overwrite: bool,
-                 disk_usage: Callable = shutil.disk_usage, png: str = "rle") -> None:
+                 disk_usage: Callable = shutil.disk_usage, png: str = "rle", frames: str = "full",
+                 full_every: int = FULL_EVERY) -> None:
     """Before the first sample: the folder can be made and written, holds no session (unless
     ``overwrite``), and its disk has room for the session plus the reserve. SessionError /
     FieldRunError saying what is wrong."""
@@ -316,7 +336,7 @@ def check_output(out: Path, device: Device, samples: int, *, reserve_bytes: int,
         probe.unlink()
     except OSError as exc:
         raise SessionError(f"output folder is not writable: {exc.strerror or exc}", file=out) from None
-    need = estimate_bytes(device, samples, png) + int(reserve_bytes)
+    need = estimate_bytes(device, samples, png, frames, full_every) + int(reserve_bytes)
     free = int(disk_usage(out).free)
     if free < need:
         raise FieldRunError(f"{out}: not enough free disk space for {samples} samples: about {need / 1e9:.2f} GB "
@@ -503,8 +523,10 @@ class RecordWriter(threading.Thread):
     is a view of the records)."""
 
     def __init__(self, writer: SessionWriter, fixes: JsonLines, recorder, result: RunResult, reserve_bytes: int,
-                 stop: threading.Event, disk_usage: Callable = shutil.disk_usage, png: str = "rle"):
+                 stop: threading.Event, disk_usage: Callable = shutil.disk_usage, png: str = "rle", *,
+                 frames: str = "full", full_every: int = FULL_EVERY):
         super().__init__(name="field-writer", daemon=True)
+        self.policy, self.full_every = frames, int(full_every)
         self.writer, self.fixes, self.recorder, self.result = writer, fixes, recorder, result
         self.reserve, self.stop, self.disk_usage = int(reserve_bytes), stop, disk_usage
         self.png = png
@@ -563,14 +585,25 @@ class RecordWriter(threading.Thread):
         n = int(line["sample"])
         names, written = {}, []
         try:
-            for cam, img in frames.items():
-                if img is None:
-                    names[cam] = None
-                    continue
-                rel = self.writer.frame_path(n, cam)
-                write_png(self.writer.folder / rel, img, self.png)
+            windows = job.fix.windows
+            if self.policy == "none":
+                names = {cam: None for cam in frames}
+            elif self.policy == "stamps" and windows is not None and n % self.full_every != 0:
+                live = {cam: img for cam, img in frames.items() if img is not None}
+                rel = f"{FRAMES}/{n:06d}_stamps.fits"
+                write_atomic(self.writer.folder / rel, encode_stamps(live, windows[1], windows[0]),
+                             "could not write the stamps file", sync=False)
                 written.append(self.writer.folder / rel)
-                names[cam] = rel
+                names = {cam: (rel if img is not None else None) for cam, img in frames.items()}
+            else:
+                for cam, img in frames.items():
+                    if img is None:
+                        names[cam] = None
+                        continue
+                    rel = self.writer.frame_path(n, cam)
+                    write_png(self.writer.folder / rel, img, self.png)
+                    written.append(self.writer.folder / rel)
+                    names[cam] = rel
             self.writer.write_line({**line, "frames": names})
         except BaseException:
             for path in written:  # frames without their line would disagree with samples.jsonl
@@ -716,7 +749,7 @@ def clear_session_files(folder: Path, keep=()) -> list[str]:
     frames = folder / FRAMES
     if frames.is_dir():
         for p in frames.iterdir():
-            if re.fullmatch(r"\d{6}_.+\.png", p.name) or p.name.endswith(".tmp.png"):
+            if re.fullmatch(r"\d{6}_.+\.(png|fits)", p.name) or p.name.endswith((".tmp.png", ".fits.tmp")):
                 remove(p)
             else:
                 left.append(f"{FRAMES}/{p.name}")
@@ -803,8 +836,9 @@ def prepare_resume(folder) -> ResumeState:
                                f"says {angles[s.sample]}: cannot resume", file=lines_path)
     frames = folder / FRAMES
     if frames.is_dir():
-        orphans = [p for p in frames.iterdir() if re.fullmatch(r"\d{6}_.+\.png", p.name) and int(p.name[:6]) >= first]
-        for p in orphans + list(frames.glob("*.tmp.png")):
+        orphans = [p for p in frames.iterdir() if re.fullmatch(r"\d{6}_.+\.(png|fits)", p.name)
+                   and int(p.name[:6]) >= first]
+        for p in orphans + list(frames.glob("*.tmp.png")) + list(frames.glob("*.fits.tmp")):
             p.unlink()
         if orphans:
             notes.append(f"{len(orphans)} frame file(s) of sample(s) whose line never reached disk: deleted")
@@ -851,8 +885,11 @@ def _config_from_settings(settings: dict, config: RunConfig | None) -> RunConfig
     """The RunConfig of a resumed session: its recorded settings, the rest from ``config``."""
     base = config or RunConfig()
     known = {"samples": "samples", "rate_hz": "rate_hz", "tilt_reads": "tilt_reads", "frame_png": "frame_png",
-             "frame_every": "frame_every", "jpeg_quality": "jpeg_quality", "recording": "recording"}
-    return replace(base, **{attr: settings[key] for key, attr in known.items() if key in settings}, overwrite=False)
+             "frame_every": "frame_every", "jpeg_quality": "jpeg_quality", "recording": "recording",
+             "frames": "frames", "full_every": "full_every"}
+    kept = {attr: settings[key] for key, attr in known.items() if key in settings}
+    kept.setdefault("frames", "full")  # sessions recorded before the policy kept every frame
+    return replace(base, **kept, overwrite=False)
 
 
 def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | None = None, site: dict | None = None,
@@ -898,7 +935,8 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
                             "has no turntable; use --plan single")
     png = config.frame_png or "rle"
     check_output(out, device, len(angles), reserve_bytes=config.reserve_bytes,
-                 overwrite=config.overwrite or resume, disk_usage=disk_usage, png=png)
+                 overwrite=config.overwrite or resume, disk_usage=disk_usage, png=png,
+                 frames=config.frames, full_every=config.full_every)
     left = clear_session_files(out, keep=[device_file]) if config.overwrite and state is None else []
     for name, data in (twin_files or {}).items():
         out.mkdir(parents=True, exist_ok=True)
@@ -915,6 +953,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
         settings = {"plan": plan.name, "plan_source": plan.source,
                     "plan_steps": [[s.turntable_deg, s.samples] for s in plan.steps], "samples": len(angles),
                     "rate_hz": config.rate_hz, "tilt_reads": config.tilt_reads, "frame_png": png,
+                    "frames": config.frames, "full_every": config.full_every,
                     "frame_every": config.frame_every, "jpeg_quality": config.jpeg_quality,
                     "recording": config.recording, "cameras": list(devices.cameras),
                     "recording_id": str(uuid.uuid4())}
@@ -940,7 +979,8 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     q: queue.Queue = queue.Queue(maxsize=config.queue_samples)
     acq = Acquisition(devices, angles, config, q, stop, truth_source=truth_source, has_turntable=has_turntable,
                       first=first, t_start=None if state is None else state.t_start)
-    records = RecordWriter(writer, fixes, recorder, result, config.reserve_bytes, stop, disk_usage, png)
+    records = RecordWriter(writer, fixes, recorder, result, config.reserve_bytes, stop, disk_usage, png,
+                           frames=config.frames, full_every=config.full_every)
     records.timeout_s = config.writer_timeout_s
     run = FieldSession(config=config, result=result, acquisition=acq, queue=q, records=records, writer=writer,
                        fixes=fixes, recorder=recorder,

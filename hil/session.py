@@ -346,6 +346,7 @@ class Session:
             raise SessionError("expected a JSON object", file=meta_path)
         _check_meta(self.meta, meta_path)
         self.truth = self.meta.pop("truth", None)
+        self._stamps: tuple = (None, {})  # the last stamps file read and its rebuilt frames
 
     @property
     def site(self) -> dict | None:
@@ -410,9 +411,27 @@ class Session:
             raise SessionError(sample.frame_problems[camera])
         rel = sample.frames.get(camera)
         if rel is None:
-            raise SessionError(f"sample {sample.sample} has no frame for camera '{camera}'",
+            policy = self.frame_policy
+            kept = (f" (this session keeps no frames: session.json field.frames is {policy!r}; its live fix "
+                    "is in fixes.jsonl)" if policy == "none" else "")
+            raise SessionError(f"sample {sample.sample} has no frame for camera '{camera}'{kept}",
                                file=self.folder / SAMPLES, line=sample.line, field=f"frames.{camera}")
-        return read_frame(self.resolve(rel, line=sample.line, field=f"frames.{camera}"))
+        path = self.resolve(rel, line=sample.line, field=f"frames.{camera}")
+        if path.suffix.lower() == ".fits":  # the stamps policy: the frame rebuilt from its stamps
+            from hil.stamps import frames_from_stamps
+
+            if self._stamps[0] != path:  # one file holds every camera: rebuilt once
+                self._stamps = (path, frames_from_stamps(read_regular(path, MAX_FRAME_BYTES, "stamps file"), path))
+            if camera not in self._stamps[1]:
+                raise SessionError(f"the stamps file has no camera '{camera}'", file=path)
+            return self._stamps[1][camera]
+        return read_frame(path)
+
+    @property
+    def frame_policy(self) -> str:
+        """The frame-retention policy the session was recorded with (session.json
+        ``field.frames``: "full", "stamps" or "none"; "full" when absent)."""
+        return str((self.meta.get("field") or {}).get("frames", "full"))
 
 
 class SessionWriter:

@@ -71,6 +71,9 @@ class Fix:
     rotation: np.ndarray | None = field(default=None, repr=False)
     timings_ms: dict = field(default_factory=dict)
     warnings: list = field(default_factory=list)
+    #: tracking fixes: (search radius px, camera -> (n, 2) predicted u, v px) of the windows the
+    #: centroider measured (what the ``stamps`` frame policy keeps, :mod:`hil.stamps`); else None
+    windows: tuple | None = field(default=None, repr=False)
 
     def record(self) -> dict:
         """The fix record of docs/formats.md (one JSON object)."""
@@ -258,6 +261,8 @@ class Solver:
         cov = self._angle_covariance(r_mat, b[keep], sig[keep], res[keep], ident.cameras[keep])
         fix = self._fix(sample, utc_text, r_mat, lat, lon, az, cov, cents, ident, keep, res, height_m)
         fix.mode = "tracking" if prior is not None and ident.mode == "tracking" else "lost-in-space"
+        if attempt == "windows":
+            fix.windows = self._windows
         fix.p_false = float(ident.p_false)
         timings["total"] = 1e3 * (time.perf_counter() - t0)
         fix.timings_ms = timings
@@ -365,6 +370,7 @@ class Solver:
                           self.catalog.mag[near[inside]] <= self.options.tracking_check_mag))
         found = extract_centroids_near_many([frames[k] for k, _, _ in plans], [uv for _, uv, _ in plans],
                                             radius_px, sigma_threshold=self.options.sigma_threshold)
+        self._windows = (radius_px, {self.device.cameras[k].name: uv for k, uv, _ in plans})
         out = [_NO_STARS] * len(frames)
         bright_predicted = bright_found = 0
         for (k, _, bright), c in zip(plans, found):
