@@ -110,7 +110,7 @@ class _NoticeView:
 #: Options a resumed run takes from the session itself (--resume refuses them).
 _SESSION_OPTIONS = ("out_dir", "calibration", "samples", "rate", "plan", "clock", "seed", "budget", "bias", "fault",
                     "site", "dov", "reference_azimuth", "tilt_reads", "frames_every", "all_frames", "recording", "png",
-                    "overwrite")
+                    "frames", "full_every", "overwrite")
 
 
 def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool, view):
@@ -179,6 +179,11 @@ def run(
     all_frames: bool = typer.Option(False, "--all-frames", help="Every sample's frames in the recording."),
     recording: bool = typer.Option(True, "--recording/--no-recording", help="Write session.rrd."),
     png: str = typer.Option("rle", "--png", help="Frame files: rle (lossless, 0.57 MB a frame) or stored (1.6 MB, faster)."),
+    frames: str = typer.Option("stamps", "--frames",
+                               help="Frames kept: stamps (the tracking windows' stamps and every --full-every-th sample "
+                                    "in full, ~0.15 MB a sample, re-solvable to the same fixes), full (every frame, "
+                                    "1.7 MB a sample) or none (centroids only: not re-solvable)."),
+    full_every: int = typer.Option(60, "--full-every", help="With --frames stamps: every N-th sample in full."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a session already in --out."),
     live: bool = typer.Option(True, "--live/--no-live", help="Live console view."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
@@ -198,7 +203,7 @@ def run(
         else:
             config = RunConfig(samples=samples, rate_hz=rate, plan=plan, tilt_reads=tilt_reads,
                                frame_every=1 if all_frames else frames_every, recording=recording, overwrite=overwrite,
-                               frame_png=png)
+                               frame_png=png, frames=frames, full_every=full_every)
             result = _new_run(out_dir, config, device, mock, calibration, clock, seed, budget, bias, fault, site, dov,
                               reference_azimuth, view)
     except KeyboardInterrupt:
