@@ -103,6 +103,9 @@ class Plan:
     steps: tuple[PlanStep, ...]
     description: str = ""
     source: str = "built-in"
+    #: the plan file's frame-retention policy and full-frame interval (None: the run's default)
+    frames: str | None = None
+    full_every: int | None = None
 
     @property
     def total_samples(self) -> int:
@@ -160,7 +163,8 @@ def load_plan_file(path) -> Plan:
     from hil.tomlcheck import read_toml
 
     data = read_toml(path, PlanFileError)
-    return Plan(str(data.get("name", path.stem)), tuple(steps), str(data.get("description", "")), str(path))
+    return Plan(str(data.get("name", path.stem)), tuple(steps), str(data.get("description", "")), str(path),
+                frames=data.get("frames"), full_every=data.get("full_every"))
 
 
 def resolve_plan(spec=None, samples: int | None = None) -> tuple[Plan, list[float]]:

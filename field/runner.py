@@ -72,7 +72,7 @@ from hil.resolve import Resolver, site_solver, solve_recorded
 from hil.score import Scorer
 from field.summary import lateness_stats, lost_reason
 from hil.solve import Fix, Solver
-from hil.stamps import encode_stamps
+from hil.stamps import DEFAULT_POLICY, FULL_EVERY, POLICIES, encode_stamps
 from hil.units import ARCSEC
 
 FIXES = "fixes.jsonl"
@@ -178,10 +178,7 @@ def field_twin(seed: int = 1, *, device=None, budget=None, clock: str = "fast", 
 
 
 # ---------------------------------------------------------------------------- settings
-#: Frame-retention policies (RunConfig.frames) and the default full-frame interval of "stamps"
-#: (docs/formats.md "Frame retention": 3 full frames every 60 samples add ~25 kB a sample).
-FRAME_POLICIES = ("full", "stamps", "none")
-FULL_EVERY = 60
+FRAME_POLICIES = POLICIES  # RunConfig.frames (hil.stamps)
 
 
 @dataclass
@@ -194,9 +191,10 @@ class RunConfig:
     compressed, "rle" (lossless, 1.7 MB a sample; a 1000-sample twin run as fast as possible took
     56 s with it) or "stored" (4.7 MB a sample), :func:`hil.session.encode_png`; None: "rle";
     frames: the frame-retention policy (:data:`FRAME_POLICIES`, docs/formats.md "Frame
-    retention"): "full" every frame as PNG; "stamps" (the default) the tracking windows' stamps
+    retention"): "full" every frame as PNG; "stamps" the tracking windows' stamps
     (:mod:`hil.stamps`) and every ``full_every``-th sample, and every sample not solved by
-    tracking, in full; "none" no frames (the fix records keep the centroids). frame_every: log every N-th
+    tracking, in full; "none" no frames (the fix records keep the centroids); None: the plan
+    file's ``frames`` (and ``full_every``), else "stamps" (and :data:`FULL_EVERY`). frame_every: log every N-th
     sample's frames to the recording (0: none; 1: all); jpeg_quality: of the recorded frames;
     recording: write session.rrd; reserve_bytes: free space kept on the disk (the run stops
     before going below it); queue_samples: samples in flight between threads;
@@ -208,8 +206,8 @@ class RunConfig:
     plan: object = None
     tilt_reads: int = 10
     frame_png: str | None = None
-    frames: str = "stamps"
-    full_every: int = FULL_EVERY
+    frames: str | None = None
+    full_every: int | None = None
     frame_every: int = 10
     jpeg_quality: int = 75
     recording: bool = True
@@ -234,9 +232,10 @@ class RunConfig:
             raise ValueError(f"jpeg_quality must be an integer in [1, 100], got {self.jpeg_quality!r}")
         if self.frame_png is not None and self.frame_png not in PNG_MODES:
             raise ValueError(f"frame_png must be one of {PNG_MODES} or None, got {self.frame_png!r}")
-        if self.frames not in FRAME_POLICIES:
+        if self.frames is not None and self.frames not in FRAME_POLICIES:
             raise ValueError(f"frames must be one of {FRAME_POLICIES}, got {self.frames!r}")
-        if not (isinstance(self.full_every, int) and not isinstance(self.full_every, bool) and self.full_every >= 1):
+        if self.full_every is not None and not (isinstance(self.full_every, int)
+                                                and not isinstance(self.full_every, bool) and self.full_every >= 1):
             raise ValueError(f"full_every must be an integer >= 1, got {self.full_every!r}")
         if not (isinstance(self.queue_samples, int) and self.queue_samples >= 1):
             raise ValueError(f"queue_samples must be an integer >= 1, got {self.queue_samples!r}")
@@ -889,6 +888,7 @@ def _config_from_settings(settings: dict, config: RunConfig | None) -> RunConfig
              "frames": "frames", "full_every": "full_every"}
     kept = {attr: settings[key] for key, attr in known.items() if key in settings}
     kept.setdefault("frames", "full")  # sessions recorded before the policy kept every frame
+    kept.setdefault("full_every", FULL_EVERY)
     return replace(base, **kept, overwrite=False)
 
 
@@ -929,6 +929,8 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
         config.check()
         plan, angles = resolve_plan(config.plan, config.samples)
         first = 0
+        config = replace(config, frames=config.frames or plan.frames or DEFAULT_POLICY,
+                         full_every=config.full_every or plan.full_every or FULL_EVERY)
     has_turntable = devices.turntable is not None
     if not has_turntable and len(plan.positions) > 1:
         raise FieldRunError(f"plan {plan.name!r} turns the head to {len(plan.positions)} positions, but the device set "
@@ -1312,6 +1314,9 @@ def replay_session(folder, device=None, *, out=None, solver: Solver | None = Non
     from hil.resolve import solve_session_lines
 
     session = Session(folder)
+    if session.frame_policy == "none":
+        raise SessionError("this session keeps no frames (session.json field.frames is 'none'): it cannot be "
+                           "re-solved; 'hil field report' summarises its live fixes", file=session.folder / SESSION_JSON)
     dest = Path(out) if out is not None else session.folder / "replay"
     dest.mkdir(parents=True, exist_ok=True)
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)

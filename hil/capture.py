@@ -44,6 +44,7 @@ from typing import Callable
 from hil.device import Device
 from hil.errors import DeviceError, InputError
 from hil.session import SessionWriter
+from hil.stamps import POLICIES
 from hil.timescale import utc_iso
 from hil.tomlcheck import Field, check_table, read_toml
 
@@ -74,7 +75,8 @@ _STEP_SCHEMA = {"turntable_deg": Field("float", required=True, lo=-3600.0, hi=36
 #: and a description; a ``[calibration]`` table (calibration.plan) is read by the calibration
 #: and ignored by ``hil capture`` and ``hil field run``.
 _PLAN_SCHEMA = {"position": Field("tables", required=True), "name": Field("str"), "description": Field("str"),
-                "calibration": Field("table")}
+                "calibration": Field("table"), "frames": Field("str", choices=POLICIES),
+                "full_every": Field("int", lo=1)}
 
 
 def plan_steps(data: dict, path, error: type[InputError] = None, default_samples: int = 1) -> list[PlanStep]:

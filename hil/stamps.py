@@ -18,19 +18,23 @@ a tracking re-solve with the same device file reads the same pixels in its windo
 solve did and gives the same fix (tests/field/test_frame_retention.py).
 
 File format: FITS (readable by astropy, cfitsio, ds9, fitsio), one file a sample, written to a
-temporary file and renamed (a kill leaves the old state or the whole file). For each camera:
+temporary file and renamed (a kill leaves the old state or the whole file). Three extensions
+after an empty primary HDU (header ``POLICY``, ``RADIUS``, ``MARGIN``, ``HALF``), few so that a
+replay parses few headers:
 
-* ``STAMPS_<CAM>``: a tile-compressed image (``RICE_1``, lossless for integers, one tile a
-  stamp) of shape (n, 2h + 1, 2h + 1), the cut-outs; header ``CAMERA``, ``FRAME_W``,
-  ``FRAME_H`` (px), ``BKG`` and ``NOISE`` (ADU: median and robust rms of the kept pixels),
-  ``HALF`` (h, px), ``NSTAMPS``, ``QUANTUM`` (ADU);
-* ``ORIGIN_<CAM>``: a binary table, one row a stamp: ``X0``, ``Y0`` (px, 0-based column and row
-  of the stamp's first pixel in the frame; stamps are moved to lie inside the frame);
+* ``STAMPS``: a tile-compressed image (``RICE_1``, lossless for integers, one tile a stamp), a
+  cube of shape (n, 2h + 1, 2h + 1): every camera's stamps, camera after camera;
+* ``CAMERAS``: a binary table, one row a camera: ``NAME``, ``FIRST`` and ``COUNT`` (its rows of
+  the cube), ``FRAME_W``, ``FRAME_H`` (px), ``BKG``, ``NOISE`` (ADU: median and 3-sigma clipped rms
+  of its stamps' pixels), ``QUANTUM`` (the data step, ADU), ``BITS`` (8 or
+  16: the frame's pixel type; the cube is 16-bit);
+* ``ORIGIN``: a binary table, one row a stamp: ``X0``, ``Y0`` (px, 0-based column and row of
+  the stamp's first pixel in the frame; stamps are moved to lie inside the frame).
 
-:func:`frame_from_stamps` rebuilds a frame: a fixed pseudo-random noise field at the stamps'
-background and rms (rounded to the data step), then the stamps. Pixels outside
-the stamps are therefore not the sky: a full-frame (lost-in-space) search on a rebuilt frame
-finds the stars inside the stamps only.
+:func:`frames_from_stamps` rebuilds the frames: a fixed pseudo-random noise field at each
+camera's background and rms (rounded to the data step), then the stamps. Pixels outside the
+stamps are therefore not the sky: a full-frame (lost-in-space) search on a rebuilt frame finds
+the stars inside the stamps only.
 """
 
 from __future__ import annotations
@@ -44,6 +48,11 @@ import numpy as np
 
 from hil.errors import SessionError
 
+#: The frame-retention policies of a field session (docs/formats.md "Frame retention"), the
+#: default one, and its default interval of samples kept in full.
+POLICIES = ("full", "stamps", "none")
+DEFAULT_POLICY = "stamps"
+FULL_EVERY = 100
 #: Extra pixels kept about each tracking search box (see the module docstring): a prediction
 #: that moves by up to this much under another calibration still finds its whole box.
 MARGIN_PX = 4
@@ -81,10 +90,8 @@ def encode_stamps(frames: dict[str, np.ndarray], windows: dict[str, np.ndarray],
     from astropy.io import fits
 
     half = stamp_half(radius_px, margin_px)
-    hdus = [fits.PrimaryHDU()]
-    hdus[0].header["POLICY"] = ("stamps", "celestial-hil frame retention")
-    hdus[0].header["RADIUS"] = (float(radius_px), "tracking search radius, px")
-    hdus[0].header["MARGIN"] = (int(margin_px), "extra px about each search box")
+    s = 2 * half + 1
+    cubes, origins, rows = [], [], []
     for cam, img in frames.items():
         a = np.asarray(img)
         if a.ndim != 2 or a.dtype not in (np.uint8, np.uint16):
@@ -92,24 +99,34 @@ def encode_stamps(frames: dict[str, np.ndarray], windows: dict[str, np.ndarray],
         uv = np.asarray(windows.get(cam, np.zeros((0, 2))), dtype=float).reshape(-1, 2)
         cuts, origin = cut_stamps(a, uv, half)
         pix = cuts.reshape(-1) if cuts.size else a[::7, ::5].reshape(-1)
-        bkg = float(np.median(pix))
-        noise = float(1.4826 * np.median(np.abs(pix.astype(np.float64) - bkg)))
-        s = 2 * half + 1
-        st = fits.CompImageHDU(cuts if cuts.size else np.zeros((1, s, s), a.dtype), name=f"STAMPS_{cam}",
+        bkg, noise = _level(pix)
+        rows.append((cam, sum(c.shape[0] for c in cubes), cuts.shape[0], a.shape[1], a.shape[0], bkg, noise, _quantum(a),
+                     8 * a.dtype.itemsize))
+        cubes.append(cuts.astype(np.uint16))
+        origins.append(origin)
+    cube = np.concatenate(cubes) if cubes else np.zeros((0, s, s), np.uint16)
+    origin = np.concatenate(origins) if origins else np.zeros((0, 2), np.int64)
+    primary = fits.PrimaryHDU()
+    primary.header["POLICY"] = ("stamps", "celestial-hil frame retention")
+    primary.header["RADIUS"] = (float(radius_px), "tracking search radius, px")
+    primary.header["MARGIN"] = (int(margin_px), "extra px about each search box")
+    primary.header["HALF"] = (half, "stamp half-size, px")
+    stamps = fits.CompImageHDU(cube if cube.shape[0] else np.zeros((1, s, s), np.uint16), name="STAMPS",
                                compression_type="RICE_1", tile_shape=(1, s, s))
-        st.header["CAMERA"] = cam
-        st.header["NSTAMPS"] = (int(cuts.shape[0]), "stamps (0: the one image is a placeholder)")
-        st.header["FRAME_W"], st.header["FRAME_H"] = a.shape[1], a.shape[0]
-        st.header["HALF"] = (half, "stamp half-size, px")
-        st.header["BKG"] = (bkg, "median of the stamps' pixels, ADU")
-        st.header["NOISE"] = (noise, "robust rms of the stamps' pixels, ADU")
-        table = fits.BinTableHDU.from_columns(
-            [fits.Column(name="X0", format="J", array=origin[:, 0]), fits.Column(name="Y0", format="J", array=origin[:, 1])],
-            name=f"ORIGIN_{cam}")
-        st.header["QUANTUM"] = (_quantum(a), "data step, ADU (16: 12-bit data in the top bits)")
-        hdus += [st, table]
+    col = list(zip(*rows)) if rows else [[] for _ in range(9)]
+    cameras = fits.BinTableHDU.from_columns([
+        fits.Column(name="NAME", format=f"{max([len(c) for c in col[0]] + [1])}A", array=np.array(col[0], dtype=str)),
+        *(fits.Column(name=n, format="J", array=np.array(v, dtype=np.int64))
+          for n, v in (("FIRST", col[1]), ("COUNT", col[2]), ("FRAME_W", col[3]), ("FRAME_H", col[4]))),
+        fits.Column(name="BKG", format="D", unit="adu", array=np.array(col[5], dtype=float)),
+        fits.Column(name="NOISE", format="D", unit="adu", array=np.array(col[6], dtype=float)),
+        fits.Column(name="QUANTUM", format="J", unit="adu", array=np.array(col[7], dtype=np.int64)),
+        fits.Column(name="BITS", format="J", array=np.array(col[8], dtype=np.int64))], name="CAMERAS")
+    table = fits.BinTableHDU.from_columns(
+        [fits.Column(name="X0", format="J", unit="pix", array=origin[:, 0]),
+         fits.Column(name="Y0", format="J", unit="pix", array=origin[:, 1])], name="ORIGIN")
     buf = io.BytesIO()
-    fits.HDUList(hdus).writeto(buf)
+    fits.HDUList([primary, stamps, cameras, table]).writeto(buf)
     return buf.getvalue()
 
 
@@ -117,6 +134,17 @@ def encode_stamps(frames: dict[str, np.ndarray], windows: dict[str, np.ndarray],
 def _noise_field(shape: tuple[int, int]) -> np.ndarray:
     """A fixed standard-normal field (seed 0) for the pixels outside the stamps."""
     return np.random.default_rng(0).standard_normal(shape).astype(np.float32)
+
+
+def _level(pix: np.ndarray) -> tuple[float, float]:
+    """Background and noise (ADU) of pixel values: the median, and the rms about it of the
+    pixels within 3 robust sigma (1.4826 x median absolute deviation, at least 1 ADU) divided by
+    sqrt(0.97334), the variance of a unit normal cut at +-3 (the stars are left out; unlike the
+    median absolute deviation it is not biased by integer steps)."""
+    d = pix.astype(np.float64) - np.median(pix)
+    cut = 3.0 * max(1.4826 * float(np.median(np.abs(d))), 1.0)
+    kept = d[np.abs(d) <= cut]
+    return float(np.median(pix)), float(np.sqrt(np.mean(kept ** 2) / 0.97334)) if kept.size else 0.0
 
 
 def _quantum(a: np.ndarray) -> int:
@@ -130,35 +158,37 @@ def _quantum(a: np.ndarray) -> int:
 
 def frames_from_stamps(data: bytes, path: Path | None = None) -> dict[str, np.ndarray]:
     """Every camera's frame rebuilt from a stamps file's bytes (module docstring): camera ->
-    2-D uint8/uint16 array; SessionError naming ``path`` when the file is not a stamps file."""
+    2-D uint8 or uint16 array (as recorded); SessionError naming ``path`` when the file is not a stamps file."""
     from astropy.io import fits
 
     try:
         with fits.open(io.BytesIO(data), memmap=False) as hdul:
-            parts = {}
-            for hdu in hdul:
-                if not hdu.name.startswith("STAMPS_"):
-                    continue
-                hdr = hdu.header
-                origin = hdul["ORIGIN_" + hdu.name[7:]].data
-                parts[str(hdr["CAMERA"])] = (np.asarray(hdu.data), int(hdr["NSTAMPS"]), int(hdr["FRAME_W"]),
-                                             int(hdr["FRAME_H"]), float(hdr["BKG"]), float(hdr["NOISE"]),
-                                             int(hdr["QUANTUM"]), np.asarray(origin["X0"]), np.asarray(origin["Y0"]))
+            cube = np.asarray(hdul["STAMPS"].data)
+            cams = hdul["CAMERAS"].data
+            origin = hdul["ORIGIN"].data
+            x0, y0 = np.asarray(origin["X0"]), np.asarray(origin["Y0"])
+            rows = [(str(c["NAME"]), int(c["FIRST"]), int(c["COUNT"]), int(c["FRAME_W"]), int(c["FRAME_H"]),
+                     float(c["BKG"]), float(c["NOISE"]), int(c["QUANTUM"]), int(c["BITS"])) for c in cams]
     except Exception as exc:  # astropy raises many types for a bad file
         raise SessionError(f"not a readable stamps file ({type(exc).__name__}: {exc})", file=path) from None
+    if cube.ndim != 3:
+        raise SessionError(f"the STAMPS image has shape {cube.shape}, not (n, size, size)", file=path)
+    s = cube.shape[-1]
     out = {}
-    for cam, (cuts, n, w, h, bkg, noise, quantum, x0, y0) in parts.items():
-        if cuts.ndim != 3 or w * h > 64 << 20 or quantum < 1:
-            raise SessionError(f"camera {cam}: not a stamps image ({cuts.shape}, {w} x {h} px)", file=path)
-        dtype = np.uint8 if cuts.dtype == np.uint8 else np.uint16
+    for cam, first, n, w, h, bkg, noise, quantum, bits in rows:
+        if not (0 < w * h <= 64 << 20 and s <= min(w, h) and quantum >= 1 and bits in (8, 16) and 0 <= first
+                and first + n <= min(cube.shape[0], x0.size)):
+            raise SessionError(f"camera {cam}: the CAMERAS row does not fit the file ({w} x {h} px, stamps "
+                               f"{first}..{first + n} of {cube.shape[0]})", file=path)
+        xs, ys = x0[first:first + n], y0[first:first + n]
+        if n and (np.any(xs < 0) or np.any(ys < 0) or np.any(xs + s > w) or np.any(ys + s > h)):
+            raise SessionError(f"camera {cam}: a stamp's origin lies outside the {w} x {h} frame", file=path)
+        dtype = np.uint8 if bits == 8 else np.uint16
         top = np.iinfo(dtype).max // quantum * quantum
         fill = np.rint((bkg + max(noise, 0.0) * _noise_field((h, w))) / quantum) * quantum
         frame = np.clip(fill, 0, top).astype(dtype)
-        s = cuts.shape[-1]
-        if n and (np.any(x0 < 0) or np.any(y0 < 0) or np.any(x0 + s > w) or np.any(y0 + s > h) or len(x0) != n):
-            raise SessionError(f"camera {cam}: a stamp's origin lies outside the {w} x {h} frame", file=path)
         for k in range(n):
-            frame[y0[k]:y0[k] + s, x0[k]:x0[k] + s] = cuts[k]
+            frame[ys[k]:ys[k] + s, xs[k]:xs[k] + s] = cube[first + k]
         out[cam] = frame
     return out
 

@@ -179,11 +179,14 @@ def run(
     all_frames: bool = typer.Option(False, "--all-frames", help="Every sample's frames in the recording."),
     recording: bool = typer.Option(True, "--recording/--no-recording", help="Write session.rrd."),
     png: str = typer.Option("rle", "--png", help="Frame files: rle (lossless, 0.57 MB a frame) or stored (1.6 MB, faster)."),
-    frames: str = typer.Option("stamps", "--frames",
+    frames: Optional[str] = typer.Option(None, "--frames", show_default=False,
                                help="Frames kept: stamps (the tracking windows' stamps and every --full-every-th sample "
                                     "in full, ~0.15 MB a sample, re-solvable to the same fixes), full (every frame, "
-                                    "1.7 MB a sample) or none (centroids only: not re-solvable)."),
-    full_every: int = typer.Option(60, "--full-every", help="With --frames stamps: every N-th sample in full."),
+                                    "1.7 MB a sample) or none (centroids only: not re-solvable). Default: the plan "
+                                    "file's 'frames', else stamps."),
+    full_every: Optional[int] = typer.Option(None, "--full-every", show_default=False,
+                                             help="With --frames stamps: every N-th sample in full (default: the plan "
+                                                  "file's 'full_every', else 60)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a session already in --out."),
     live: bool = typer.Option(True, "--live/--no-live", help="Live console view."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),

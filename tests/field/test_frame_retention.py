@@ -81,14 +81,13 @@ def test_stamps_file_read_by_astropy(nights):
     sample = next(s for s in stamps.samples() if str(next(iter(s.frames.values()))).endswith(".fits"))
     ref = next(s for s in full.samples() if s.sample == sample.sample)
     with fits.open(nights["stamps"] / next(iter(sample.frames.values()))) as hdul:
+        cube, cams, origin = hdul["STAMPS"].data, hdul["CAMERAS"].data, hdul["ORIGIN"].data
+        assert cube.dtype == np.uint16 and sorted(cams["NAME"]) == sorted(sample.frames)
+        size = cube.shape[-1]
         checked = 0
-        for cam in sample.frames:
-            cube = hdul[f"STAMPS_{cam.upper()}"].data
-            origin = hdul[f"ORIGIN_{cam.upper()}"].data
-            assert cube.dtype == np.uint16
-            frame = read_frame(nights["full"] / ref.frames[cam])
-            size = cube.shape[-1]
-            for k in range(hdul[f"STAMPS_{cam.upper()}"].header["NSTAMPS"]):
+        for row in cams:
+            frame = read_frame(nights["full"] / ref.frames[row["NAME"]])
+            for k in range(row["FIRST"], row["FIRST"] + row["COUNT"]):
                 x0, y0 = origin["X0"][k], origin["Y0"][k]
                 np.testing.assert_array_equal(cube[k], frame[y0:y0 + size, x0:x0 + size])
                 checked += 1
