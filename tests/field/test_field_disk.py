@@ -121,7 +121,7 @@ class FaultyDisk:
 def _run(out, *args):
     """``hil field run`` in-process (the command's own handlers, exit code and messages)."""
     r = CliRunner().invoke(field_app, ["run", "--out", str(out), "--samples", "12", "--plan", "single", "--no-live",
-                                       "--frames-every", "2", "--json", *args])
+                                       "--frames-every", "2", "--frames", "full", "--json", *args])
     assert "Traceback" not in r.output, r.output
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
     return r
@@ -151,6 +151,20 @@ def test_a_refused_frame_write_ends_the_run_with_its_reason(tmp_path, monkeypatc
 
 
 @pytest.mark.timeout(300)
+def test_a_refused_stamps_write_ends_the_run_with_its_reason(tmp_path, monkeypatch):
+    # the frame policy "stamps" (the default): sample 0 is kept in full, 1, 2, 3 ... as stamps
+    # files; the third stamps file (sample 3) is refused
+    disk = FaultyDisk(monkeypatch, lambda n: n.endswith("_stamps.fits.tmp"), errno.ENOSPC, skip=2)
+    out = tmp_path / "s"
+    r = _run(out, "--frames", "stamps")
+    assert disk.hits and r.exit_code == EXIT_STOPPED, r.output
+    assert "writing sample 3 failed" in r.stderr
+    held = check_records(out)
+    assert held["lines"] == [0, 1, 2] and check_summary(out, held)["run"]["not_recorded_samples"][0] == 3
+    _no_leftovers(out)
+
+
+@pytest.mark.timeout(300)
 def test_a_writer_that_raises_anything_does_not_hang_the_run(tmp_path, monkeypatch):
     real = runner.write_png
 
@@ -160,7 +174,7 @@ def test_a_writer_that_raises_anything_does_not_hang_the_run(tmp_path, monkeypat
         return real(path, img, mode)
 
     monkeypatch.setattr(runner, "write_png", broken)
-    res = run_twin_session(tmp_path / "s", seed=1, config=RunConfig(samples=12, plan="single"))
+    res = run_twin_session(tmp_path / "s", seed=1, config=RunConfig(samples=12, plan="single", frames="full"))
     assert "an encoder bug" in res.stopped and res.exit_code() == EXIT_STOPPED
     assert check_records(tmp_path / "s")["lines"] == [0, 1]
 
@@ -256,7 +270,8 @@ if len(sys.argv) > 4:
     resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[4]), resource.RLIM_INFINITY))
 plenty = lambda path: type("U", (), {"free": 10 ** 12})()  # the disk says it has room: the kernel decides
 res = run_twin_session(sys.argv[1], seed=1, disk_usage=plenty if sys.argv[3] == "lie" else __import__("shutil").disk_usage,
-                       config=RunConfig(samples=int(sys.argv[2]), plan="single", frame_every=1, reserve_bytes=0))
+                       config=RunConfig(samples=int(sys.argv[2]), plan="single", frame_every=1, reserve_bytes=0,
+                                        frames="full"))
 print(json.dumps(res.as_dict()))
 sys.exit(res.exit_code())
 """
@@ -366,7 +381,8 @@ def test_a_disk_that_hangs_does_not_hang_the_run(tmp_path, monkeypatch):
     monkeypatch.setattr(runner, "write_png", hanging)
     try:
         res = run_twin_session(tmp_path / "s", seed=1,
-                               config=RunConfig(samples=40, plan="single", frame_every=0, writer_timeout_s=3.0))
+                               config=RunConfig(samples=40, plan="single", frame_every=0, writer_timeout_s=3.0,
+                                                                frames="full"))
     finally:
         release.set()
     assert any("did not finish" in f for f in res.faults) and res.exit_code() == EXIT_STOPPED

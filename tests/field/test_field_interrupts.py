@@ -28,7 +28,7 @@ from hil.resolve import Resolver
 from hil.session import JsonLines
 from hil.solve import Solver
 
-CONFIG = dict(plan="single", frame_every=2)
+CONFIG = dict(plan="single", frame_every=2, frames="full")  # every frame a PNG: the frame writes are tested
 
 
 @pytest.fixture(scope="module")
