@@ -4,7 +4,9 @@
 the astronomic latitude and longitude by eq. 11 inverted), the reference azimuth, and per usable
 sample a :class:`FrameSet` (UTC, inclinometer reading, weather, encoder, turntable position, tilt
 weight, the centroids of each camera). Samples that cannot be used are listed with their reason;
-frames without stars are counted per camera.
+frames without stars are counted per camera. A field session kept with the ``stamps`` frame
+policy gives the stars inside its stamps on the samples not kept in full (docs/formats.md
+"Frame retention"); one kept with ``none`` is refused.
 """
 
 from __future__ import annotations
@@ -92,6 +94,10 @@ def read_session(folder, device: Device | str | Path | None = None, options: Fit
     """Read a session folder and measure the centroids of every frame (docs/calibration-method.md, step 1)."""
     opts = options or FitOptions()
     session = Session(folder)
+    if session.frame_policy == "none":
+        raise CalibrationError("the session keeps no frames (session.json field.frames is 'none'): there are no "
+                               "centroids to calibrate from; record with --frames stamps or full",
+                               file=session.folder / "session.json", field="field.frames")
     dev = device if isinstance(device, Device) else (load_device(device) if device else session.device())
     site, lat, lon, site_rad = _site_of(session)
     lines = list(session.samples())

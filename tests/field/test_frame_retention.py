@@ -102,3 +102,22 @@ def test_none_policy_keeps_centroids_and_says_it_cannot_resolve(nights):
     fixes = list(solve_session(folder))
     assert not any(f.ok for f in fixes)
     assert "keeps no frames" in fixes[0].reason
+
+
+def test_replay_and_calibration_refuse_a_none_session_and_read_stamps(nights):
+    from calibration.options import CalibrationError
+    from calibration.session_data import read_session
+    from field.runner import replay_session
+    from hil.errors import SessionError
+
+    with pytest.raises(SessionError, match="keeps no frames"):
+        replay_session(nights["none"])
+    with pytest.raises(CalibrationError, match="keeps no frames"):
+        read_session(nights["none"])
+    full, stamps = read_session(nights["full"]), read_session(nights["stamps"])
+    assert len(stamps.samples) == len(full.samples) == N
+    for a, b in zip(full.samples, stamps.samples):
+        for ca, cb in zip(a.centroids, b.centroids):
+            assert 0 < len(cb) <= len(ca)  # the stars inside the stamps, found in the full frame too
+            d = np.hypot(ca.u[:, None] - cb.u[None, :], ca.v[:, None] - cb.v[None, :]).min(axis=0)
+            assert np.all(d < 0.05), d  # px: the same pixels, the same fit to its stopping rule
