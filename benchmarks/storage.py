@@ -1,6 +1,6 @@
 """Session storage benchmark: bytes per sample and replay speed of each frame-retention policy.
 
-``.venv/bin/python benchmarks/storage.py [--samples 120] [--full-every 60] [--seed 1] [--keep DIR]``
+``.venv/bin/python benchmarks/storage.py [--samples 200] [--full-every 100] [--seed 1] [--keep DIR]``
 
 For each policy (``full``, ``stamps``, ``none``; docs/formats.md "Frame retention") one twin
 session (``field.runner.run_twin_session``: the paper's field world, four-position plan, no
@@ -33,6 +33,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from field.runner import RunConfig, run_twin_session  # noqa: E402
 from hil.resolve import solve_session  # noqa: E402
+from hil.stamps import FULL_EVERY  # noqa: E402
 
 NIGHT = 28_800
 TARGET = 5e9
@@ -57,8 +58,8 @@ def _agree(a, b) -> bool:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--samples", type=int, default=120)
-    ap.add_argument("--full-every", type=int, default=60)
+    ap.add_argument("--samples", type=int, default=200)
+    ap.add_argument("--full-every", type=int, default=FULL_EVERY)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--keep", type=Path, default=None, help="Keep the sessions in this folder.")
     args = ap.parse_args(argv)

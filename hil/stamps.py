@@ -23,7 +23,9 @@ after an empty primary HDU (header ``POLICY``, ``RADIUS``, ``MARGIN``, ``HALF``)
 replay parses few headers:
 
 * ``STAMPS``: a tile-compressed image (``RICE_1``, lossless for integers, one tile a stamp), a
-  cube of shape (n, 2h + 1, 2h + 1): every camera's stamps, camera after camera;
+  cube of shape (n, 2h + 1, 2h + 1): every camera's stamps, camera after camera, each pixel
+  divided by its camera's ``QUANTUM`` (a clipped 65535 of 12-bit data stored as 4096: the pixel
+  is min(stored x QUANTUM, 65535));
 * ``CAMERAS``: a binary table, one row a camera: ``NAME``, ``FIRST`` and ``COUNT`` (its rows of
   the cube), ``FRAME_W``, ``FRAME_H`` (px), ``BKG``, ``NOISE`` (ADU: median and 3-sigma clipped rms
   of its stamps' pixels), ``QUANTUM`` (the data step, ADU), ``BITS`` (8 or
@@ -102,7 +104,10 @@ def encode_stamps(frames: dict[str, np.ndarray], windows: dict[str, np.ndarray],
         bkg, noise = _level(pix)
         rows.append((cam, sum(c.shape[0] for c in cubes), cuts.shape[0], a.shape[1], a.shape[0], bkg, noise, _quantum(a),
                      8 * a.dtype.itemsize))
-        cubes.append(cuts.astype(np.uint16))
+        q = rows[-1][7]
+        # 12-bit data in 16-bit words: stored as pixel // 16 (the 4 zero bits would cost RICE 4 bits a
+        # pixel), a clipped 65535 as 4096
+        cubes.append((cuts.astype(np.uint16) // q + (cuts == 65535) * (q > 1)).astype(np.uint16))
         origins.append(origin)
     cube = np.concatenate(cubes) if cubes else np.zeros((0, s, s), np.uint16)
     origin = np.concatenate(origins) if origins else np.zeros((0, 2), np.int64)
@@ -188,7 +193,8 @@ def frames_from_stamps(data: bytes, path: Path | None = None) -> dict[str, np.nd
         fill = np.rint((bkg + max(noise, 0.0) * _noise_field((h, w))) / quantum) * quantum
         frame = np.clip(fill, 0, top).astype(dtype)
         for k in range(n):
-            frame[ys[k]:ys[k] + s, xs[k]:xs[k] + s] = cube[first + k]
+            frame[ys[k]:ys[k] + s, xs[k]:xs[k] + s] = np.minimum(cube[first + k].astype(np.int64) * quantum,
+                                                                 np.iinfo(dtype).max)
         out[cam] = frame
     return out
 

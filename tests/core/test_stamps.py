@@ -20,6 +20,9 @@ def _frames(dtype, quantum=1):
 @pytest.mark.parametrize("dtype, quantum", [(np.uint16, 1), (np.uint16, 16), (np.uint8, 1)])
 def test_stamps_round_trip(dtype, quantum):
     frames = _frames(dtype, quantum)
+    if quantum > 1:
+        frames["cam0"][301, 500] = frames["cam0"][302, 500] = 65535  # clipped pixels of 12-bit data
+        frames["cam0"][303, 500] = 65520
     # windows inside, at a corner (moved inside the frame) and none for cam1
     windows = {"cam0": np.array([[500.2, 300.7], [3.0, 2.0], [1020.0, 766.0]]), "cam1": np.zeros((0, 2))}
     back = frames_from_stamps(encode_stamps(frames, windows, radius_px=18.8))
@@ -28,7 +31,7 @@ def test_stamps_round_trip(dtype, quantum):
     for cam, img in frames.items():
         assert back[cam].dtype == img.dtype and back[cam].shape == img.shape
         if quantum > 1:
-            assert not np.any(back[cam] % quantum)  # the data step survives: same saturation level
+            assert not np.any(back[cam][back[cam] < 65535] % quantum)  # the data step survives
     a, b = frames["cam0"], back["cam0"]
     np.testing.assert_array_equal(b[301 - h:302 + h, 500 - h:501 + h], a[301 - h:302 + h, 500 - h:501 + h])
     np.testing.assert_array_equal(b[:2 * h + 1, :2 * h + 1], a[:2 * h + 1, :2 * h + 1])

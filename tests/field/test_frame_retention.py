@@ -89,7 +89,8 @@ def test_stamps_file_read_by_astropy(nights):
             frame = read_frame(nights["full"] / ref.frames[row["NAME"]])
             for k in range(row["FIRST"], row["FIRST"] + row["COUNT"]):
                 x0, y0 = origin["X0"][k], origin["Y0"][k]
-                np.testing.assert_array_equal(cube[k], frame[y0:y0 + size, x0:x0 + size])
+                pixels = np.minimum(cube[k].astype(np.int64) * row["QUANTUM"], 65535)
+                np.testing.assert_array_equal(pixels, frame[y0:y0 + size, x0:x0 + size])
                 checked += 1
     assert checked >= 6
 
