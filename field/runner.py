@@ -308,10 +308,10 @@ def estimate_bytes(device: Device, samples: int, png: str = "rle", frames: str =
                    full_every: int = FULL_EVERY) -> int:
     """Disk needed by ``samples`` samples (bytes): 16-bit frames ("stored": their raw size;
     "rle": half of it, the worst seen on star frames, typical 0.36), plus 8 kB of lines and fix
-    records a sample; "stamps": 200 kB of stamps a sample (measured 110 kB, benchmarks/storage.py)
+    records a sample; "stamps": 150 kB of stamps a sample (measured 61 kB, benchmarks/storage.py)
     and the full frames of every ``full_every``-th sample; "none": the 8 kB only."""
     frame = sum(c.width * c.height * 2 for c in device.cameras) * (1.0 if png == "stored" else 0.5)
-    per = {"full": frame, "stamps": 200e3 + frame / full_every, "none": 0.0}[frames]
+    per = {"full": frame, "stamps": 150e3 + frame / full_every, "none": 0.0}[frames]
     return int(samples * (per + 8192))
 
 

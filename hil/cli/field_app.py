@@ -181,7 +181,7 @@ def run(
     png: str = typer.Option("rle", "--png", help="Frame files: rle (lossless, 0.57 MB a frame) or stored (1.6 MB, faster)."),
     frames: Optional[str] = typer.Option(None, "--frames", show_default=False,
                                help="Frames kept: stamps (the tracking windows' stamps and every --full-every-th sample "
-                                    "in full, ~0.13 MB a sample, re-solvable to the same fixes), full (every frame, "
+                                    "in full, ~0.08 MB a sample, re-solvable to the same fixes), full (every frame, "
                                     "1.7 MB a sample) or none (centroids only: not re-solvable). Default: the plan "
                                     "file's 'frames', else stamps."),
     full_every: Optional[int] = typer.Option(None, "--full-every", show_default=False,
