@@ -56,6 +56,7 @@ from scipy.spatial.transform import Rotation
 
 from hil.camera import Camera
 from hil.camera import project as camera_project
+from hil.device import Device
 from hil.frames import body_to_camera, perpendicular_basis
 from hil.units import ARCSEC
 
@@ -485,3 +486,24 @@ def projection_sigma_arcsec(cam: Camera, cov: np.ndarray, u: np.ndarray, v: np.n
 def model_error_arcsec(est: Camera, true: Camera, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """(N,) angle (arcsec) between the body-frame rays of pixels (u, v) through two cameras."""
     return ray_angles_arcsec(est.unproject_body(u, v), true.unproject_body(u, v))
+
+
+def calibration_tilt_arcsec(nominal: Device, true: Device, grid: tuple[int, int] = (17, 13)) -> tuple[float, float, float]:
+    """How the true device's calibration errors act on a solve with the nominal device.
+
+    Over a grid of pixels in every camera, the ray the solver computes (nominal camera model)
+    and the true ray of that pixel differ by the best-fit small rotation Q = I + [w]x (body
+    frame, Wahba by SVD): the solver sees every star rotated by w. A rotation -w_y about Y_B
+    lifts stars along X_B as an inclinometer bias b_rho does, +w_x about X_B as b_tau, and w_z
+    about the vertical turns the solved azimuth. Returns (b_rho, b_tau, dA) arcsec: the
+    inclinometer-bias equivalent and the azimuth change."""
+    from hil.wahba import solve_svd
+
+    seen, real = [], []
+    for cn, ct in zip(nominal.cameras, true.cameras):
+        u, v = np.meshgrid(np.linspace(0, cn.width - 1, grid[0]), np.linspace(0, cn.height - 1, grid[1]))
+        seen.append(cn.unproject_body(u.ravel(), v.ravel()))
+        real.append(ct.unproject_body(u.ravel(), v.ravel()))
+    q = solve_svd(np.vstack(seen), np.vstack(real), np.ones(sum(len(s) for s in seen)), refine=False)
+    w = 0.5 * np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / ARCSEC
+    return float(-w[1]), float(w[0]), float(w[2])

@@ -4,7 +4,7 @@ star fields on a surveyed pillar (calibration/), then the session solved with th
 Why it is needed. The twin's head is not the nominal one: every camera's mount and optics are
 off by the budget's calibration errors (paper section 2.1 items 7-8; budget ``device.*``).
 Their net effect on a solve is a small rotation of the three cameras together
-(:func:`field.runner.calibration_tilt_arcsec`). Its horizontal part acts as an inclinometer
+(:func:`calibration.model.calibration_tilt_arcsec`). Its horizontal part acts as an inclinometer
 bias, which the four-position plan cancels. Its part about Z_B (-0.94" on seed 1) is a fixed
 azimuth error that no turntable plan can cancel, because it turns with the head. Star images
 cannot see it either: a turn of all the mounts about Z_B is a gauge freedom of the calibration
@@ -125,7 +125,7 @@ def calibrate_field_head(out, *, seed: int = 1, device=None, budget=None, bias="
 
     capture_progress(done, total, line, stars) and fit_progress(stage, done, total) are the
     callbacks of calibration.capture and calibration.fit."""
-    from field.runner import calibration_tilt_arcsec
+    from calibration.model import calibration_tilt_arcsec
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

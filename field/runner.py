@@ -37,7 +37,7 @@ intact, when free space falls below a reserve.
 The paper's field world. :func:`field_twin` builds the default twin: the Changchun site,
 1000 samples at 1 s, the budget's Table 1 errors, the deflection-data error at the budget's
 mean, and a fixed inclinometer bias chosen so that the world's total fixed error, with the
-twin's own calibration errors (:func:`calibration_tilt_arcsec`) included, is the paper's second
+twin's own calibration errors (:func:`calibration.model.calibration_tilt_arcsec`) included, is the paper's second
 field result (163.0 m, 3.5"; :func:`paper_field_bias_arcsec`).
 """
 
@@ -73,7 +73,7 @@ from hil.score import Scorer
 from field.summary import lateness_stats, lost_reason
 from hil.solve import Fix, Solver
 from hil.stamps import DEFAULT_POLICY, FULL_EVERY, POLICIES, encode_stamps
-from hil.units import ARCSEC
+from calibration.model import calibration_tilt_arcsec
 
 FIXES = "fixes.jsonl"
 TWIN_DEVICE = "twin_device.toml"  # the twin's head, when not the nominal one (for --resume)
@@ -89,27 +89,6 @@ class FieldRunError(HilError):
 
 
 # ---------------------------------------------------------------------- the paper's world
-def calibration_tilt_arcsec(nominal: Device, true: Device, grid: tuple[int, int] = (17, 13)) -> tuple[float, float, float]:
-    """How the true device's calibration errors act on a solve with the nominal device.
-
-    Over a grid of pixels in every camera, the ray the solver computes (nominal camera model)
-    and the true ray of that pixel differ by the best-fit small rotation Q = I + [w]x (body
-    frame, Wahba by SVD): the solver sees every star rotated by w. A rotation -w_y about Y_B
-    lifts stars along X_B as an inclinometer bias b_rho does, +w_x about X_B as b_tau, and w_z
-    about the vertical turns the solved azimuth. Returns (b_rho, b_tau, dA) arcsec: the
-    inclinometer-bias equivalent and the azimuth change."""
-    from hil.wahba import solve_svd
-
-    seen, real = [], []
-    for cn, ct in zip(nominal.cameras, true.cameras):
-        u, v = np.meshgrid(np.linspace(0, cn.width - 1, grid[0]), np.linspace(0, cn.height - 1, grid[1]))
-        seen.append(cn.unproject_body(u.ravel(), v.ravel()))
-        real.append(ct.unproject_body(u.ravel(), v.ravel()))
-    q = solve_svd(np.vstack(seen), np.vstack(real), np.ones(sum(len(s) for s in seen)), refine=False)
-    w = 0.5 * np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / ARCSEC
-    return float(-w[1]), float(w[0]), float(w[2])
-
-
 def paper_field_bias_arcsec(twin, result: dict | None = None) -> tuple[float, float]:
     """The residual inclinometer bias (rho, tau) arcsec that gives ``twin``'s world the paper's
     total fixed error (default :data:`PAPER_FIELD_RESULT`).
@@ -117,7 +96,7 @@ def paper_field_bias_arcsec(twin, result: dict | None = None) -> tuple[float, fl
     A fixed vertical error of D arcsec is D * m_per_arcsec metres (eq. 13 at the site); its
     east-west part D_E turns the azimuth by D_E tan(phi) (eq. 12's form). The geodetic total
     is ``D = d + c - e``: the inclinometer bias d and the calibration's bias equivalent c
-    (:func:`calibration_tilt_arcsec`), both rotated from body to east/north by the azimuth of
+    (:func:`calibration.model.calibration_tilt_arcsec`), both rotated from body to east/north by the azimuth of
     X_B at turntable 0, minus the deflection-data error e = (eta, xi) (eqs. 11-12). The
     calibration's azimuth turn dA adds to D_E tan(phi); D_E is chosen so the total is
     +-``azimuth_arcsec`` (the sign of dA), D_N > 0 makes |D| the position error."""

@@ -19,7 +19,7 @@ Three kinds of error, added as covariances (docs/field.md, "The combined estimat
 
    * the calibration: the device's parameter covariance (the fit archive's, else the budget's
      ``device.*`` sizes) propagated to the body rotation w that the solver sees
-     (:func:`field.runner.calibration_tilt_arcsec`: an equivalent inclinometer bias
+     (:func:`calibration.model.calibration_tilt_arcsec`: an equivalent inclinometer bias
      (b_rho, b_tau) and an azimuth turn d_A) by a numerical Jacobian; and the stated 1-sigma
      of the reference azimuth a "reference"-gauge calibration was tied to (the archive's
      ``shared.reference_sigma_arcsec``): its survey error turns every azimuth;
@@ -81,11 +81,11 @@ def _rms(src) -> float:
 
 
 def calibration_effect_cov(device, cov: np.ndarray) -> np.ndarray:
-    """(3, 3) covariance (arcsec^2) of (b_rho, b_tau, d_A) of :func:`field.runner.calibration_tilt_arcsec`
+    """(3, 3) covariance (arcsec^2) of (b_rho, b_tau, d_A) of :func:`calibration.model.calibration_tilt_arcsec`
     for a device whose cameras' parameters (per camera :data:`calibration.model.CAMERA_PARAMS`,
     cameras in order) have covariance ``cov`` (10 C x 10 C, the parameters' own units)."""
     from calibration.model import camera_vector, camera_with_vector
-    from field.runner import calibration_tilt_arcsec
+    from calibration.model import calibration_tilt_arcsec
 
     cams = list(device.cameras)
     npc = len(_STEPS)
