@@ -32,6 +32,12 @@ Entities (units in the names; angles in degrees unless they say arcsec):
 * ``fix/latitude_deg``, ``fix/longitude_deg``, ``fix/azimuth_deg`` (geodetic),
   ``fix/astronomic/...`` (the same before eqs. 11-12), ``fix/stars_used``,
   ``fix/residual_rms_arcsec``;
+* ``fix/azimuth0_deg``: the geodetic azimuth of X_B at turntable 0, the fix's azimuth minus the
+  sample's turntable angle (the encoder's, else the plan's), wrapped into [0, 360): the quantity
+  that should stay constant over the session while ``fix/azimuth_deg`` jumps with the table;
+  ``fix/azimuth0_deviation_arcsec``: its deviation (wrapped, arcsec) from the running median of
+  the values this recording holds so far (:func:`azimuth0_deviation_arcsec`; a resumed session's
+  new segment starts its median again), so that arcsecond changes can be seen;
 * ``errors/position_m``, ``errors/azimuth_arcsec``: geodetic errors as the summary scores them
   (eqs. 13-14, :class:`hil.score.Scorer`): against the twin's truth on a twin session, else the
   surveyed reference (the azimuth reference is then the reference azimuth plus the encoder angle);
@@ -64,7 +70,7 @@ RECORDING = "session.rrd"
 SCALARS = (
     "fix/latitude_deg", "fix/longitude_deg", "fix/azimuth_deg",
     "fix/astronomic/latitude_deg", "fix/astronomic/longitude_deg", "fix/astronomic/azimuth_deg",
-    "fix/stars_used", "fix/residual_rms_arcsec",
+    "fix/stars_used", "fix/residual_rms_arcsec", "fix/azimuth0_deg",
     "errors/position_m", "errors/azimuth_arcsec",
     "sensors/tilt/rho_deg", "sensors/tilt/tau_deg",
     "sensors/met/temperature_c", "sensors/met/pressure_hpa", "sensors/met/humidity_pct",
@@ -83,6 +89,9 @@ def scalar_values(line: dict, rec: dict, row: dict) -> dict[str, float]:
                     "fix/astronomic/latitude_deg": a["lat_deg"], "fix/astronomic/longitude_deg": a["lon_deg"],
                     "fix/astronomic/azimuth_deg": a["azimuth_deg"], "fix/stars_used": rec["stars_used"],
                     "fix/residual_rms_arcsec": rec["residual_rms_arcsec"]})
+        tt = line.get("turntable_deg")
+        tt = line.get("plan_turntable_deg") if tt is None else tt
+        out["fix/azimuth0_deg"] = (g["azimuth_deg"] - float(tt or 0.0)) % 360.0
         for key, ent in (("position_m", "errors/position_m"), ("azimuth_arcsec", "errors/azimuth_arcsec")):
             if row.get(key) is not None and math.isfinite(row[key]):
                 out[ent] = row[key]
@@ -123,6 +132,8 @@ def blueprint(cameras: list[str]):
     fix = rrb.Tabs(rrb.TimeSeriesView(origin="fix/latitude_deg", name="latitude (deg)"),
                    rrb.TimeSeriesView(origin="fix/longitude_deg", name="longitude (deg)"),
                    rrb.TimeSeriesView(origin="fix/azimuth_deg", name="azimuth (deg)"),
+                   rrb.TimeSeriesView(origin=AZIMUTH0_DEVIATION, name="azimuth at turntable 0, from its median (arcsec)"),
+                   rrb.TimeSeriesView(origin="fix/azimuth0_deg", name="azimuth at turntable 0 (deg)"),
                    rrb.TimeSeriesView(origin="fix/stars_used", name="stars used"),
                    rrb.TimeSeriesView(origin="fix/residual_rms_arcsec", name="residual rms (arcsec)"), name="fix")
     sensors = rrb.Tabs(rrb.TimeSeriesView(origin="sensors/tilt", name="tilt (deg)"),
@@ -136,6 +147,18 @@ def blueprint(cameras: list[str]):
     right = rrb.Vertical(errors, fix, sensors, rrb.TextLogView(origin="log", name="device log"),
                          row_shares=[3, 3, 3, 2])
     return rrb.Blueprint(rrb.Horizontal(cams, right, column_shares=[2, 3]), collapse_panels=True)
+
+#: The deviation of ``fix/azimuth0_deg`` from its running median (arcsec), not a scalar of one
+#: sample: it depends on the samples before it (:func:`azimuth0_deviation_arcsec`).
+AZIMUTH0_DEVIATION = "fix/azimuth0_deviation_arcsec"
+
+
+def azimuth0_deviation_arcsec(history: list[float]) -> float:
+    """The last of ``history`` (azimuths of X_B at turntable 0, deg, in sample order) minus the
+    median of all of them, wrapped into (-180, 180] deg, in arcsec. The angles are unwrapped
+    about the first one, so a median across 0/360 deg is right."""
+    d = (np.asarray(history, float) - history[0] + 180.0) % 360.0 - 180.0
+    return float(((d[-1] - np.median(d) + 180.0) % 360.0 - 180.0) * 3600.0)
 
 
 class Recorder:
@@ -167,6 +190,7 @@ class Recorder:
         self.recording_id = recording_id
         self.rec.save(str(self.path), default_blueprint=blueprint(device.camera_names))
         self._hip_index = None
+        self._azimuth0: list[float] = []
         self._closed = False
         self._static(site, reference, plan)
 
@@ -204,8 +228,12 @@ class Recorder:
         k = int(line["sample"])
         self._set_time(k, line.get("utc"))
         rec = fix.record()
-        for ent, value in scalar_values(line, rec, row).items():
+        values = scalar_values(line, rec, row)
+        for ent, value in values.items():
             self.rec.log(ent, rr.Scalars(value))
+        if "fix/azimuth0_deg" in values:
+            self._azimuth0.append(values["fix/azimuth0_deg"])
+            self.rec.log(AZIMUTH0_DEVIATION, rr.Scalars(azimuth0_deviation_arcsec(self._azimuth0)))
         for e in line.get("errors", []):
             level = "INFO" if "reconnected" in e else ("WARN" if "warning" in e else "ERROR")
             self.rec.log("log", rr.TextLog(f"sample {k}: {e}", level=level))

@@ -249,6 +249,8 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     out["lateness"] = _lateness(lines.values())
     out["per_fix"] = _grouped(raw, tab, tab.ok)
     corrected = {k: np.full(len(tab), np.nan) for k in raw}
+    signed = {"per_fix": scorer.signed(tab, tab.glat, tab.glon, tab.gaz)}
+    signed["corrected"] = {k: np.full(len(tab), np.nan) for k in signed["per_fix"]}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
@@ -258,6 +260,9 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
                                    g[:, 0], g[:, 1], g[:, 2])
         out["corrected"] = _grouped(corrected, tab, comb.used)
         out["combined"] = {**comb.as_dict(), "errors": scorer.combined(comb)}
+        signed["corrected"] = scorer.signed(tab, g[:, 0], g[:, 1], g[:, 2])
+        north, east = scorer.signed_position(comb.geodetic["lat_deg"], comb.geodetic["lon_deg"])
+        out["combined"]["signed"] = {"north_m": float(north), "east_m": float(east)}
         if session.truth and "inclinometer_bias_deg" in session.truth:
             nominal = _device_bias(session)
             true = session.truth["inclinometer_bias_deg"]
@@ -270,7 +275,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     if isinstance(meta_field.get("runs"), list) and len(meta_field["runs"]) > 1:
         out["runs"] = meta_field["runs"]
     out["paper_field"] = PAPER_FIELD
-    return out, tab, {"per_fix": raw, "corrected": corrected}
+    return out, tab, {"per_fix": raw, "corrected": corrected, "signed": signed}
 
 
 def lateness_stats(values) -> dict:
@@ -471,47 +476,145 @@ def record_lines(book: dict, run: dict) -> list[str]:
     return out
 
 
-def plot_figures(tab: FixTable, errs: dict, summary: dict, dest) -> list[Path]:
-    """Figs. 9 and 10 of the paper for this session: per-fix position and azimuth errors
-    against the sample number, coloured by turntable position, with M (eq. 15) and, below,
-    the same with the bias removed and the combined estimate. PNG paths."""
-    import matplotlib
+#: How far from the median (in robust sigmas, 1.4826 MAD) an error may lie and still set the
+#: axis of the session figures; beyond it a point is drawn as a marker at the axis edge. Five
+#: robust sigmas hold all but 6e-7 of a normal scatter, so only real outliers are clipped.
+ROBUST_K = 5.0
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
+def robust_limits(values, keep=()) -> tuple[float, float]:
+    """Axis limits (lo, hi) of ``values`` that one outlier cannot stretch: the data range cut to
+    median +- :data:`ROBUST_K` x 1.4826 MAD, widened to hold ``keep`` (0, the
+    combined estimate), padded by 8 %."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    keep = [float(k) for k in keep if k is not None and np.isfinite(k)]
+    if v.size:
+        med = float(np.median(v))
+        s = 1.4826 * float(np.median(np.abs(v - med)))
+        lo, hi = float(v.min()), float(v.max())
+        if s > 0:
+            lo, hi = max(lo, med - ROBUST_K * s), min(hi, med + ROBUST_K * s)
+    else:
+        lo = hi = 0.0
+    lo, hi = min([lo] + keep), max([hi] + keep)
+    pad = 0.08 * (hi - lo) or max(abs(hi), 1.0) * 0.1
+    return lo - pad, hi + pad
+
+
+def position_means(values, keys) -> dict:
+    """Each turntable position's mean of ``values`` and its sigma, the standard error of the mean
+    from the scatter of its fixes (std / sqrt(n), n - 1 in the std): {key: (mean, sem, n)}."""
+    v = np.asarray(values, float)
+    out = {}
+    for key in dict.fromkeys(np.asarray(keys).tolist()):
+        x = v[(np.asarray(keys) == key) & np.isfinite(v)]
+        sem = float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else float("nan")
+        out[key] = (float(x.mean()) if x.size else float("nan"), sem, int(x.size))
+    return out
+
+
+def signed_error_figure(sample, keys, panels, title: str):
+    """A figure of signed per-fix errors over a session: one row per panel, the errors against
+    the sample number coloured by turntable position (``keys``), each position's mean with its
+    sigma (:func:`position_means`) drawn over its samples, an optional dashed line (e.g. the
+    combined estimate), zero marked, and a histogram of the errors beside the series. The axis is
+    :func:`robust_limits`'s: points beyond it are drawn as triangles on the axis edge and counted
+    in the legend, which sits outside the data. ``panels``: list of dicts with ``values``,
+    ``ylabel`` (with its unit), ``unit``, ``title`` and optional ``line`` = (value, label).
+    Returns the matplotlib Figure (not saved)."""
+    from matplotlib.figure import Figure
+
+    sample, keys = np.asarray(sample), np.asarray(keys)
+    fig = Figure(figsize=(11, 3.1 * len(panels) + 0.9))
+    grid = fig.add_gridspec(len(panels), 2, width_ratios=(5, 1), wspace=0.04)
+    colours = {k: f"C{i % 10}" for i, k in enumerate(dict.fromkeys(keys.tolist()))}
+    for row, p in enumerate(panels):
+        ax = fig.add_subplot(grid[row, 0])
+        hax = fig.add_subplot(grid[row, 1], sharey=ax)
+        y = np.asarray(p["values"], float)
+        means = position_means(y, keys)
+        line = p.get("line")
+        lo, hi = robust_limits(y, [0.0] + ([line[0]] if line else []))  # a mean pulled by an outlier may leave it
+        for key, colour in colours.items():
+            m = (keys == key) & np.isfinite(y)
+            inside = m & (y >= lo) & (y <= hi)
+            ax.plot(sample[inside], y[inside], ".", ms=3, color=colour, label=f"turntable {key:g} deg")
+            mean, sem, n = means[key]
+            if n:
+                xs = (sample[m].min(), sample[m].max())
+                ax.plot(xs, (mean, mean), "-", color=colour, lw=2.2)
+                if np.isfinite(sem):
+                    ax.fill_between(xs, mean - sem, mean + sem, color=colour, alpha=0.25, lw=0)
+                ax.plot([], [], "-", color=colour, lw=2.2,
+                        label=f"  mean {mean:+.2f} ± {sem:.2f} {p['unit']} (SEM, n={n})")
+        low, high = np.isfinite(y) & (y < lo), np.isfinite(y) & (y > hi)
+        edge = 0.015 * (hi - lo)
+        ax.plot(sample[low], np.full(int(low.sum()), lo + edge), "v", color="crimson", ms=6)
+        ax.plot(sample[high], np.full(int(high.sum()), hi - edge), "^", color="crimson", ms=6)
+        if low.any() or high.any():
+            ax.plot([], [], "^", color="crimson", ms=6,
+                    label=f"{int(low.sum() + high.sum())} beyond the axis (drawn at its edge)")
+        ax.axhline(0.0, color="0.3", lw=0.8)
+        if line:
+            ax.axhline(line[0], color="k", lw=1.2, ls="--", label=line[1])
+        ax.set_ylim(lo, hi)
+        ax.set_ylabel(p["ylabel"])
+        ax.set_title(p["title"], fontsize=10, loc="left")
+        ax.grid(alpha=0.3)
+        ax.set_xlabel("sample number")
+        finite = y[np.isfinite(y) & (y >= lo) & (y <= hi)]
+        hax.hist(finite, bins=min(40, max(5, finite.size // 10)), range=(lo, hi), orientation="horizontal",
+                 color="0.55")
+        hax.set_xlabel("fixes per bin")
+        hax.set_ylabel(p["ylabel"])
+        hax.yaxis.set_label_position("right")
+        hax.tick_params(labelleft=False)
+        hax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.31, 1.0), borderaxespad=0.0, frameon=False)
+    fig.suptitle(title, fontsize=11)
+    fig.subplots_adjust(left=0.07, right=0.7, top=0.9, bottom=0.1, hspace=0.55)
+    return fig
+
+
+def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
+    """Figs. 9 and 10 of the paper for this session, signed: {file name: Figure}. ``signed``:
+    :meth:`hil.score.Scorer.signed` of each fix as solved (``per_fix``) and of each fix with the
+    inclinometer bias removed (``corrected``)."""
     from field.plans import position_key
 
-    dest = Path(dest)
     keys = np.array([position_key(p) for p in tab.position])
+    against = summary["scored_against"]
+    ref = "the twin's truth" if against == "truth" else "the surveyed reference"
+    sigma = "sigma: standard error of each position's mean from the scatter of its fixes"
+    comb = (summary.get("combined") or {}).get("signed") or {}
+    az_line = (summary.get("combined") or {}).get("errors", {}).get("geodetic_azimuth0_signed_arcsec")
+
+    def with_line(key, unit):
+        v = comb.get(key)
+        return None if v is None else (v, f"combined estimate {v:+.2f} {unit}")
+
+    pos = [{"values": signed["per_fix"][k], "unit": "m", "ylabel": f"{name} error (m)",
+            "title": f"{name} error of each fix as solved (geodetic, solved minus {ref})",
+            "line": with_line(k, "m")}
+           for k, name in (("north_m", "north"), ("east_m", "east"))]
+    az = [{"values": signed["per_fix"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
+           "title": f"azimuth error of each fix as solved (geodetic, solved minus {ref})"},
+          {"values": signed["corrected"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
+           "title": "the same with the inclinometer bias removed",
+           "line": None if az_line is None else (az_line, f"combined estimate (X_B at turntable 0) {az_line:+.2f}\"")}]
+    return {FIG9: signed_error_figure(tab.sample, keys, pos,
+                                      f"Field session: signed position error (eq. 13 by component) against {ref}\n{sigma}"),
+            FIG10: signed_error_figure(tab.sample, keys, az,
+                                       f"Field session: signed azimuth error (eq. 14 with its sign) against {ref}\n{sigma}")}
+
+
+def plot_figures(tab: FixTable, signed: dict, summary: dict, dest) -> list[Path]:
+    """Write :func:`session_figures` as PNGs into ``dest``; their paths."""
     paths = []
-    for fname, kind, unit, comb_key in ((FIG9, "geodetic_position_m", "m", "geodetic_position_m"),
-                                        (FIG10, "geodetic_azimuth_arcsec", "arcsec", "geodetic_azimuth0_arcsec")):
-        fig, axes = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)
-        for ax, group, title in ((axes[0], "per_fix", "each fix as solved"),
-                                 (axes[1], "corrected", "each fix with the inclinometer bias removed")):
-            y = errs[group][kind]
-            for key in dict.fromkeys(keys.tolist()):
-                m = keys == key
-                ax.plot(tab.sample[m], y[m], ".", ms=2.5, label=f"turntable {key:g} deg")
-            st = summary.get(group, {}).get("overall", {}).get(kind)
-            if st and np.isfinite(st["mean"]):
-                ax.axhline(st["mean"], color="k", lw=1, label=f"M = {st['mean']:.2f} {unit} (MS {st['ms']:.2f})")
-            if group == "corrected" and summary.get("combined", {}).get("errors", {}).get(comb_key) is not None:
-                v = summary["combined"]["errors"][comb_key]
-                ax.axhline(v, color="r", lw=1.2, ls="--", label=f"combined estimate {v:.2f} {unit}")
-            ax.set_title(title, fontsize=10)
-            ax.set_ylabel(("position" if unit == "m" else "azimuth") + f" error ({unit})")
-            ax.legend(fontsize=7, loc="upper right")
-            ax.grid(alpha=0.3)
-        axes[1].set_xlabel("sample")
-        what = "position" if unit == "m" else "azimuth"
-        fig.suptitle(f"Field session: {what} fix error (eq. {13 if unit == 'm' else 14}), against the "
-                     f"{summary['scored_against']}", fontsize=11)
-        fig.tight_layout()
-        path = dest / fname
+    for name, fig in session_figures(tab, signed, summary).items():
+        path = Path(dest) / name
         fig.savefig(path, dpi=110)
-        plt.close(fig)
         paths.append(path)
     return paths
 
@@ -527,7 +630,7 @@ def write_summary(session_folder, fixes_path=None, dest=None) -> dict:
     figure_error = None
     try:
         if len(tab):
-            summary["figures"] = [str(p) for p in plot_figures(tab, errs, summary, dest)]
+            summary["figures"] = [str(p) for p in plot_figures(tab, errs["signed"], summary, dest)]
     except OSError as exc:
         for name in (FIG9, FIG10):
             try:

@@ -152,6 +152,35 @@ class Scorer:
             out["geodetic_azimuth_arcsec"] = azimuth_error_arcsec(self.az0[1] + tt, gaz)
         return out
 
+    def signed_position(self, glat, glon) -> tuple[np.ndarray, np.ndarray]:
+        """(north, east) m of geodetic points (deg) from the site: the solved minus the site's
+        latitude and longitude along the meridian and the prime vertical of WGS-84 at the site
+        (the signed parts of eq. 13, to first order in the offset); NaN without a site."""
+        glat, glon = np.asarray(glat, float), np.asarray(glon, float)
+        if self.site_geo is None:
+            return np.full(glat.shape, np.nan), np.full(glat.shape, np.nan)
+        lat0, lon0, h = self.site_geo
+        a, f = 6378137.0, 1.0 / 298.257223563          # WGS-84
+        e2 = f * (2.0 - f)
+        w = 1.0 - e2 * math.sin(math.radians(lat0)) ** 2
+        meridian, prime = a * (1.0 - e2) / w ** 1.5 + h, a / math.sqrt(w) + h
+        return (np.radians(signed_angle_deg(glat, lat0)) * meridian,
+                np.radians(signed_angle_deg(glon, lon0)) * prime * math.cos(math.radians(lat0)))
+
+    def signed(self, tab, glat, glon, gaz) -> dict[str, np.ndarray]:
+        """Signed geodetic errors of fixes (deg arrays), solved minus what :meth:`per_fix`
+        compares with: ``north_m`` and ``east_m`` (:meth:`signed_position`) and
+        ``azimuth_arcsec`` (A - A_ref wrapped into (-180, 180] deg, arcsec; eq. 14 with its
+        sign). NaN where there is nothing to compare with. ``tab`` as for :meth:`per_fix`."""
+        north, east = self.signed_position(glat, glon)
+        out = {"north_m": north, "east_m": east, "azimuth_arcsec": np.full(len(tab), np.nan)}
+        if self.kind == "truth":
+            out["azimuth_arcsec"] = signed_angle_deg(gaz, tab.truth_gaz) * 3600.0
+        elif self.az0 is not None:
+            tt = np.where(np.isfinite(tab.turntable), tab.turntable, tab.position)
+            out["azimuth_arcsec"] = signed_angle_deg(gaz, self.az0[1] + tt) * 3600.0
+        return out
+
     def combined(self, comb) -> dict:
         """Errors of the combined estimate (position m, azimuth of X_B at table 0 arcsec)."""
         out = {}

@@ -463,3 +463,28 @@ def test_the_live_view_scores_with_the_summarys_scorer():
     con.print(render(stats))
     assert "against the twin's truth" in con.export_text()
     assert RunningStats(site, ref).label == "against the surveyed reference"
+
+
+def test_the_recording_logs_the_azimuth_at_turntable_0_and_its_deviation(session):
+    """fix/azimuth0_deg (the fix's azimuth minus its turntable angle) stays put while
+    fix/azimuth_deg turns with the table; fix/azimuth0_deviation_arcsec is each value minus the
+    running median of those before and with it (field.recording), read back from the file."""
+    from field.recording import AZIMUTH0_DEVIATION, azimuth0_deviation_arcsec
+
+    out, _ = session
+    rec = read_recording(out / "session.rrd")
+    lines = {x["sample"]: x for x in (json.loads(t) for t in (out / "samples.jsonl").read_text().splitlines())}
+    a0, raw = rec["fix/azimuth0_deg"], rec["fix/azimuth_deg"]
+    assert a0["sample"].tolist() == raw["sample"].tolist() == list(range(40))
+    for k, v, az in zip(a0["sample"].tolist(), a0["values"], raw["values"]):
+        assert v == (az - lines[k]["turntable_deg"]) % 360.0  # float64 both ways: equal
+    # the raw azimuth spans the four positions (270 deg); at turntable 0 the fixes agree within
+    # the per-fix azimuth errors of this twin: the bias's +-10" per position (fig10) plus 5 sigma
+    # of 1" of per-fix noise: well inside 60"
+    assert np.ptp(raw["values"]) > 260.0
+    assert 3600.0 * np.ptp(a0["values"]) < 60.0
+    dev = rec[AZIMUTH0_DEVIATION]
+    assert dev["sample"].tolist() == list(range(40))
+    want = [azimuth0_deviation_arcsec(a0["values"][:i + 1]) for i in range(40)]
+    assert np.allclose(dev["values"], want, rtol=0, atol=1e-9) and dev["values"][0] == 0.0
+    assert abs(dev["values"][-1] - 3600.0 * (a0["values"][-1] - np.median(a0["values"]))) < 1e-6
