@@ -1267,19 +1267,32 @@ def replay_session(folder, device=None, *, out=None, solver: Solver | None = Non
     """Re-solve every recorded sample of a session (e.g. with a new calibration) as the runner
     did (:mod:`hil.resolve`: the site prior first, tracking after), into ``out`` (default
     ``FOLDER/replay``): fixes.jsonl and the summary. ``device``: a Device or device file
-    (default: the session's). Returns the summary."""
+    (default: the session's), copied into ``out`` as device.toml, so that the replay folder says
+    what it was solved with. Returns the summary."""
     from field import summary as summ
+    from hil.device import save_device
     from hil.resolve import solve_session_lines
+    from hil.session import MAX_DEVICE_BYTES, read_regular, write_atomic
 
     session = Session(folder)
     dest = Path(out) if out is not None else session.folder / "replay"
+    if dest.exists() and os.path.samefile(dest, session.folder):
+        raise ValueError(f"{dest}: a replay goes to a folder of its own, not into the session it re-solves")
     dest.mkdir(parents=True, exist_ok=True)
+    source = device if device is not None else session.device_path()
+    if isinstance(source, Device):
+        save_device(source, dest / DEVICE_TOML)
+    elif source is not None:
+        write_atomic(dest / DEVICE_TOML, read_regular(source, MAX_DEVICE_BYTES, "device file"),
+                     "could not copy the device file")
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)
     try:
         for line, fix in solve_session_lines(folder, device, solver=solver, progress=progress):
             fixes.write(fix_line(fix, line))
     finally:
         fixes.close()
-    meta = {"replay_of": str(session.folder), "device": str(device) if device is not None else "session's"}
+    meta = {"replay_of": str(session.folder), "device": DEVICE_TOML if source is not None else None,
+            "device_source": "the session's" if device is None else (device.source if isinstance(device, Device)
+                                                                       else str(device))}
     write_json_atomic(dest / "replay.json", meta)
     return summ.write_summary(session.folder, fixes_path=dest / FIXES, dest=dest)

@@ -9,28 +9,30 @@ and scores the fixes against the twin's truth. Both are registered on the ``hil`
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out
+from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, refuse_existing, refuse_options
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
 
-def capture_twin_session(out, samples: int = 20, seed: int = 1, progress=None, **twin_options):
-    """Record ``samples`` samples from a twin into the session folder ``out`` (replaced)."""
+def capture_twin_session(out, samples: int = 20, seed: int = SEED_DEFAULT, progress=None, **twin_options):
+    """Record ``samples`` samples from a twin into the session folder ``out``, replacing a
+    session already there (every file the suite writes, :func:`field.runner.clear_session_files`;
+    files of the user's own stay)."""
+    from field.runner import clear_session_files
     from mocks.twin import capture_twin
 
     out = Path(out)
     if out.exists():
-        shutil.rmtree(out)
+        clear_session_files(out)
     return capture_twin(out, samples, progress=progress, seed=seed, **twin_options)
 
 
-def run_demo(out_dir, samples: int, console, out) -> dict:
+def run_demo(out_dir, samples: int, console, out, seed: int = SEED_DEFAULT) -> dict:
     """Capture, solve, score; print as it goes. Returns the score summary."""
     from rich.progress import Progress
 
@@ -41,7 +43,8 @@ def run_demo(out_dir, samples: int, console, out) -> dict:
     console.print(f"[bold]1/3[/] capturing {samples} samples from the digital twin into {out_dir}")
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("capture", total=samples)
-        capture_twin_session(out_dir, samples, progress=lambda done, total, line: bar.update(task, completed=done))
+        capture_twin_session(out_dir, samples, seed=seed,
+                             progress=lambda done, total, line: bar.update(task, completed=done))
     console.print("[bold]2/3[/] solving (the first run builds the star index, a few seconds)")
     fixes = []
     out.print(f"{'sample':>6} {'utc':24} {'lat_deg':>12} {'lon_deg':>13} {'azimuth_deg':>12} {'stars':>5} "
@@ -52,7 +55,7 @@ def run_demo(out_dir, samples: int, console, out) -> dict:
             out.print(f"{fix.sample:>6} {fix.utc:24} {fix.lat_deg:12.7f} {fix.lon_deg:13.7f} {fix.azimuth_deg:12.7f} "
                       f"{fix.stars_used:5d} {fix.residual_rms_arcsec:6.2f} {fix.mode:>13}", highlight=False)
         else:
-            out.print(f"{fix.sample:>6} {fix.utc or '':24} not solved: {fix.reason}", highlight=False)
+            out.print(f"{fix.sample:>6} {fix.utc or '':24} not solved: {fix.reason}", highlight=False, markup=False)
     console.print("[bold]3/3[/] scoring against the twin's truth (eqs. 13-15)")
     sc = score_fixes(out_dir, fixes)
     out.print(format_summary(sc), highlight=False)
@@ -60,13 +63,15 @@ def run_demo(out_dir, samples: int, console, out) -> dict:
 
 
 def capture(
+    ctx: typer.Context,
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
     samples: int = typer.Option(10, "--samples", min=1, help="Number of samples."),
     mock: bool = typer.Option(True, "--mock/--real", help="Use the digital twin (default) or the device file's connections."),
     device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head)."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="Error budget TOML (default: the paper's Table 1)."),
     plan: Optional[Path] = typer.Option(None, "--plan", help="Turntable plan TOML."),
-    seed: int = typer.Option(1, "--seed", help="Seed of the twin."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Twin only: seed of the world."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Record a session folder from the devices (the twin by default, which also records its truth)."""
     from rich.progress import Progress
@@ -75,8 +80,15 @@ def capture(
     from hil.cli.common import open_devices
     from mocks.twin import build_twin
 
+    from field.runner import clear_session_files
+
+    if not mock:
+        refuse_options(ctx, ("seed", "budget"), "to a real head (--real): they set the twin's world")
+    refuse_existing([out_dir / "samples.jsonl", out_dir / "session.json"], overwrite)
     try:
         steps = load_plan(plan) if plan else None
+        if overwrite and out_dir.exists():
+            clear_session_files(out_dir, keep=[device])  # nothing of the old session stays beside the new one
         if mock:
             twin = build_twin(device, budget, seed=seed)
             devices, kwargs = twin.devices(), dict(truth_source=twin, device=twin.nominal,
@@ -97,10 +109,13 @@ def capture(
 
 def demo(
     out_dir: Path = typer.Option(Path("out/demo"), "--out", help="Where the demo session goes."),
-    samples: int = typer.Option(20, "--samples", min=1),
+    samples: int = typer.Option(20, "--samples", min=1, help="Number of samples."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Capture a short session from the twin, solve it and score it against the twin's truth."""
+    refuse_existing([out_dir / "samples.jsonl", out_dir / "session.json"], overwrite)
     try:
-        run_demo(out_dir, samples, console=console, out=out)
+        run_demo(out_dir, samples, console=console, out=out, seed=seed)
     except HilError as exc:
         _fail(exc)

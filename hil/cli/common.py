@@ -54,6 +54,25 @@ def refuse_existing(paths, overwrite: bool) -> None:
         fail(f"{found[0]} exists; pass --overwrite to replace it (or choose another --out)")
 
 
+def given_options(ctx: typer.Context, names) -> list[str]:
+    """Which of the parameters ``names`` (their Python names) were typed on the command line,
+    as ``--option`` spellings (typer carries its own click: the source is compared by name)."""
+    found = []
+    for name in names:
+        if getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE":
+            param = next((p for p in ctx.command.params if p.name == name), None)
+            found.append(max(param.opts, key=len) if param is not None and param.opts else "--" + name.replace("_", "-"))
+    return found
+
+
+def refuse_options(ctx: typer.Context, names, why: str) -> None:
+    """Exit 2 (:func:`fail`) when one of the options ``names`` was given where it does not
+    apply: an option silently ignored would make the result look like something it is not."""
+    found = given_options(ctx, names)
+    if found:
+        fail(f"{', '.join(found)} {'does' if len(found) == 1 else 'do'} not apply {why}")
+
+
 def say(text, label: str = "warning", style: str = "yellow", stream: Console | None = None) -> None:
     """Print ``label: text`` on ``stream`` (default: stderr), the label in ``style`` and the
     text as it is: brackets in it (``[connections]``) are not read as Rich markup."""

@@ -26,7 +26,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, print_json, sub_app
+from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, given_options, out, print_json, refuse_existing,
+                            refuse_options, say, sub_app)
 from hil.cli.common import fail as _fail
 from hil.errors import (EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_STOPPED, EXIT_TERMINATED, HilError,
                         WriteError)
@@ -70,7 +71,7 @@ def _print_summary(summary: dict, json_out: bool) -> None:
     if json_out:
         print_json(summary)
     else:
-        out.print(format_table(summary))
+        out.print(format_table(summary), markup=False)
 
 
 _SIGNALLED = {"signal": ""}
@@ -102,7 +103,7 @@ class _NoticeView:
     def update(self, stats) -> None: ...
 
     def notice(self, text: str) -> None:
-        console.print(f"[yellow]{text}[/]", highlight=False)
+        console.print(text, style="yellow", highlight=False, markup=False)
 
     def stop(self) -> None: ...
 
@@ -121,11 +122,9 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool
     from hil.session import Session
     from hil.cli.common import open_devices
 
-    given = [name for name in _SESSION_OPTIONS  # typer carries its own click: compare the source's name
-             if getattr(ctx.get_parameter_source(name), "name", "") == "COMMANDLINE"]
+    given = given_options(ctx, _SESSION_OPTIONS)
     if given:
-        raise ValueError(f"--resume continues the session with its own settings; drop "
-                         f"{', '.join('--' + g.replace('_', '-').replace('out-dir', 'out') for g in given)}")
+        raise ValueError(f"--resume continues the session with its own settings; drop {', '.join(given)}")
     session = Session(folder)
     settings = session.meta.get("field") or {}
     if "plan_steps" not in settings:
@@ -133,7 +132,8 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool
                            file=folder / "session.json", field="field")
     is_twin = isinstance(settings.get("twin"), dict)
     if is_twin and (device is None or mock):
-        console.print(f"resuming the twin session {folder} (its seed, bias and faults; the fast clock)", highlight=False)
+        console.print(f"resuming the twin session {folder} (its seed, bias and faults; the fast clock)", highlight=False,
+                      markup=False)
         return resume_twin_session(folder, view=view)
     head = load_or_none(device) or session.device()
     if not head.tables.get("connections"):
@@ -143,7 +143,7 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool
     devices.connect()
     try:
         console.print(f"resuming {folder} with the devices of {head.source or 'the session device file'}",
-                      highlight=False)
+                      highlight=False, markup=False)
         return run_session(devices, folder, device=session.device(), view=view, resume=True)
     finally:
         devices.close()
@@ -165,7 +165,7 @@ def run(
     rate: float = typer.Option(1.0, "--rate", help="Samples per second of the devices' clock (Hz)."),
     plan: Optional[str] = typer.Option(None, "--plan", help="single, reversal, four-position (default) or a plan file."),
     clock: str = typer.Option("fast", "--clock", help="Twin only: fast (as fast as possible) or realtime."),
-    seed: int = typer.Option(1, "--seed", help="Twin only: seed of the world."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Twin only: seed of the world."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="Twin only: error budget TOML (default: Table 1)."),
     bias: str = typer.Option("paper", "--bias", help="Twin only: inclinometer bias: paper, drawn or RHO,TAU arcsec."),
     fault: list[str] = typer.Option([], "--fault", help="Twin only: a fault KEY=VALUE (mocks.twin.Faults), repeatable."),
@@ -179,7 +179,7 @@ def run(
     all_frames: bool = typer.Option(False, "--all-frames", help="Every sample's frames in the recording."),
     recording: bool = typer.Option(True, "--recording/--no-recording", help="Write session.rrd."),
     png: str = typer.Option("rle", "--png", help="Frame files: rle (lossless, 0.57 MB a frame) or stored (1.6 MB, faster)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a session already in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     live: bool = typer.Option(True, "--live/--no-live", help="Live console view."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
@@ -199,14 +199,14 @@ def run(
             config = RunConfig(samples=samples, rate_hz=rate, plan=plan, tilt_reads=tilt_reads,
                                frame_every=1 if all_frames else frames_every, recording=recording, overwrite=overwrite,
                                frame_png=png)
-            result = _new_run(out_dir, config, device, mock, calibration, clock, seed, budget, bias, fault, site, dov,
-                              reference_azimuth, view)
+            result = _new_run(ctx, out_dir, config, device, mock, calibration, clock, seed, budget, bias, fault, site,
+                              dov, reference_azimuth, view)
     except KeyboardInterrupt:
         code = EXIT_TERMINATED if _SIGNALLED["signal"] == "SIGTERM" else EXIT_INTERRUPTED
         if getattr(view, "started", False):
-            console.print(f"[yellow]stopped at once (the third stop request): every record is whole up to where it "
+            console.print(f"stopped at once (the third stop request): every record is whole up to where it "
                           f"stopped; 'hil field report {folder}' summarises it, 'hil field run --resume {folder}' "
-                          "goes on[/]", highlight=False)
+                          "goes on", style="yellow", highlight=False, markup=False)
         else:
             console.print("[yellow]interrupted before the first sample[/]")
         raise typer.Exit(code)
@@ -223,9 +223,17 @@ def run(
         raise typer.Exit(EXIT_INTERRUPTED) from None
 
 
-def _new_run(out_dir: Path, config, device, mock, calibration, clock, seed, budget, bias, fault, site, dov,
+#: Options of ``hil field run`` that set the twin's world, and those that describe a real head's site.
+TWIN_ONLY = ("clock", "seed", "budget", "bias", "fault")
+REAL_ONLY = ("site", "dov", "reference_azimuth")
+
+
+def _new_run(ctx, out_dir: Path, config, device, mock, calibration, clock, seed, budget, bias, fault, site, dov,
              reference_azimuth, view):
-    """A new session: the twin's, or the real head's of a device file with [connections]."""
+    """A new session: the twin's, or the real head's of a device file with [connections]. An
+    option that does not apply to the one chosen is refused, not ignored: the twin's world has
+    its own surveyed site, deflection data and reference azimuth (session.json records them), and
+    a real head has no seed, budget, bias, faults or fast clock."""
     from field.runner import run_session, run_twin_session, solving_device
     from hil.cli.common import open_devices
     from mocks.twin import Faults
@@ -234,16 +242,20 @@ def _new_run(out_dir: Path, config, device, mock, calibration, clock, seed, budg
     dev = load_or_none(device)
     connections = {} if dev is None else dev.tables.get("connections", {})
     if mock or not connections:
+        refuse_options(ctx, REAL_ONLY, "to the digital twin: its world has its own surveyed site, deflection data "
+                                       "and reference azimuth (recorded in session.json); they are for a real head")
         if clock not in ("fast", "realtime"):
             raise ValueError(f"--clock must be fast or realtime, got {clock!r}")
         faults = Faults.from_dict(parse_faults(fault))
         console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias}); "
-                      f"solving with {calibration or 'the nominal device'}", highlight=False)
+                      f"solving with {calibration or 'the nominal device'}", highlight=False, markup=False)
         if calibration is None:
             console.print("[yellow]note:[/] the head's calibration errors stay in the result; "
                           "'hil field calibrate' first, then --calibration, removes them", highlight=False)
         return run_twin_session(out_dir, seed=seed, config=config, device=dev, budget=budget, clock=clock,
                                 faults=faults, bias=parse_bias(bias), view=view, calibration=calibration)
+    refuse_options(ctx, TWIN_ONLY, f"to the real head of {device} (its [connections]); they set the twin's world "
+                                   "(--mock uses the twin)")
     devices, _ = open_devices(dev, mock=False)
     solve_with, solve_file = solving_device(dev, calibration)
     site_obj = None if site is None else {"lat_deg": site[0], "lon_deg": site[1], "height_m": site[2],
@@ -269,7 +281,7 @@ def _report_run(result, folder: Path, json_out: bool) -> None:
     console.print(f"{result.recorded} samples recorded, {result.solved} solved, in {result.elapsed_s:.1f} s -> {folder}"
                   + (f" (resumed at sample {result.first_sample}" + (f"; {again} recorded before solved now" if again > 0
                                                                       else "") + ")" if result.first_sample else ""),
-                  highlight=False)
+                  highlight=False, markup=False)
     if result.not_recorded:
         console.print("[red]taken but not recorded:[/] " + ", ".join(f"{k} {v}" for k, v in result.not_recorded.items()),
                       highlight=False)
@@ -280,8 +292,9 @@ def _report_run(result, folder: Path, json_out: bool) -> None:
     if code == EXIT_NOTHING_SOLVED:
         console.print("[red]no sample was solved[/] (the summary says why)", highlight=False)
     elif result.interrupted:
-        console.print(f"[yellow]session {'terminated' if result.signal == 'SIGTERM' else 'interrupted'}; what was "
-                      f"taken is recorded and summarised; 'hil field run --resume {folder}' goes on[/]", highlight=False)
+        console.print(f"session {'terminated' if result.signal == 'SIGTERM' else 'interrupted'}; what was "
+                      f"taken is recorded and summarised; 'hil field run --resume {folder}' goes on", style="yellow",
+                      highlight=False, markup=False)
     if result.faults and code != EXIT_NOTHING_SOLVED:
         console.print("[red]session stopped early or not all written:[/] ", end="")
         console.print(result.stopped, highlight=False, markup=False)
@@ -292,7 +305,7 @@ def _report_run(result, folder: Path, json_out: bool) -> None:
 def calibrate(
     out_dir: Path = typer.Option(..., "--out", help="Folder for the calibration session, calibrated.toml and its fit."),
     device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's nominal head)."),
-    seed: int = typer.Option(1, "--seed", help="Seed of the field twin whose head is calibrated."),
+    seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the field twin whose head is calibrated."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="Error budget TOML (default: Table 1)."),
     bias: str = typer.Option("paper", "--bias", help="The head's inclinometer bias: paper, drawn or RHO,TAU arcsec."),
     positions: int = typer.Option(8, "--positions", min=2, help="Turntable positions (each angle with its reversal)."),
@@ -301,7 +314,7 @@ def calibrate(
                                           help="1-sigma of the pillar's surveyed reference azimuth (arcsec; 0: exact)."),
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     report: bool = typer.Option(True, "--report/--no-report", help="Write the calibration report (PNG plots) to OUT/report."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a calibration session already in --out."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print the calibration night's record as JSON."),
 ):
     """Twin only: the calibration night of the field twin's head on a surveyed pillar, solved with the
@@ -339,18 +352,18 @@ def calibrate(
     if json_out:
         print_json(record)
     t = record["truth"]
-    text.print(f"{record['capture']}", highlight=False)
-    text.print(f"gauge {record['gauge']}; turntable zero +- {record['turntable_zero_sigma_arcsec']:.2f}\"", highlight=False)
+    text.print(f"{record['capture']}", highlight=False, markup=False)
+    text.print(f"gauge {record['gauge']}; turntable zero +- {record['turntable_zero_sigma_arcsec']:.2f}\"", highlight=False, markup=False)
     text.print(f"against the twin's true head: turn about Z_B {t['nominal_vs_true_arcsec']['azimuth']:+.2f}\" nominal, "
               f"{t['calibrated_vs_true_arcsec']['azimuth']:+.2f}\" calibrated; inclinometer bias error "
               f"({t['bias_error_arcsec'][0]:+.2f}\", {t['bias_error_arcsec'][1]:+.2f}\"); the reference's survey error "
               f"{t['reference_survey_error_arcsec']:+.2f}\"", highlight=False)
     for w in record["warnings"]:
-        console.print(f"[yellow]warning:[/] {w}", highlight=False)
+        say(w)
     if record.get("report"):
-        text.print(f"report: {night.folder / record['report']}", highlight=False)
+        text.print(f"report: {night.folder / record['report']}", highlight=False, markup=False)
     text.print(f"wrote {night.device_file}; next: hil field run --mock --seed {seed} --calibration {night.device_file} "
-              f"--out SESSION", highlight=False)
+              f"--out SESSION", highlight=False, markup=False)
 
 
 def load_or_none(path: Optional[Path]):
@@ -366,19 +379,22 @@ def replay(
     device: Optional[Path] = typer.Option(None, "--device", help="Device file to solve with (default: the session's)."),
     out_dir: Optional[Path] = typer.Option(None, "--out",
                                            help="Where the new fixes and summary go (default SESSION/replay)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
-    """Re-solve every recorded sample (e.g. with a new calibration) and summarise."""
-    from field.runner import replay_session
-
-    from field.summary import SummaryNotWritten
+    """Re-solve every recorded sample (e.g. with a new calibration) and summarise; the folder gets a
+    copy of the device file it was solved with."""
+    from field.runner import FIXES, replay_session
+    from field.summary import SUMMARY_JSON, SummaryNotWritten
 
     code = 0
+    dest = out_dir if out_dir is not None else session / "replay"
+    refuse_existing([dest / FIXES, dest / SUMMARY_JSON, dest / "replay.json"], overwrite)
     try:
         summary = replay_session(session, device, out=out_dir)
     except SummaryNotWritten as exc:
         summary, code = exc.summary, EXIT_STOPPED
-        console.print(f"[red]error:[/] {exc}", highlight=False)
+        say(exc, "error", "red")
     except WriteError as exc:
         _fail(exc, EXIT_STOPPED)
     except (HilError, ValueError, FileNotFoundError) as exc:
@@ -394,18 +410,27 @@ def replay(
 def report(
     session: Path = typer.Argument(..., help="Session folder of a field run."),
     fixes: Optional[Path] = typer.Option(None, "--fixes", help="Fix records to use (default SESSION/fixes.jsonl)."),
+    out_dir: Optional[Path] = typer.Option(
+        None, "--out", help="Where the summary and figures go (default: beside the fix records, where they are rebuilt)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
-    """Rebuild the summary of a session: summary.json, summary.txt and the figures."""
-    from field.summary import SummaryNotWritten, write_summary
+    """Rebuild the summary of a session: summary.json, summary.txt and the figures. Beside the fix
+    records they are rebuilt from those records (replaced: nothing else is in them); in another
+    --out an existing summary is refused without --overwrite."""
+    from field.summary import FIG9, FIG10, SUMMARY_JSON, SUMMARY_TXT, SummaryNotWritten, write_summary
 
     code = 0
+    dest = out_dir if out_dir is not None else (None if fixes is None else Path(fixes).parent)
+    if out_dir is not None:
+        refuse_existing([out_dir / n for n in (SUMMARY_JSON, SUMMARY_TXT, FIG9, FIG10)], overwrite)
     try:
-        dest = None if fixes is None else Path(fixes).parent
+        if out_dir is not None:
+            out_dir.mkdir(parents=True, exist_ok=True)
         summary = write_summary(session, fixes_path=fixes, dest=dest)
     except SummaryNotWritten as exc:
         summary, code = exc.summary, EXIT_STOPPED
-        console.print(f"[red]error:[/] {exc}", highlight=False)
+        say(exc, "error", "red")
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
     _print_summary(summary, json_out)

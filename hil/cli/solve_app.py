@@ -12,6 +12,8 @@ from typing import Optional
 
 import typer
 
+from rich.markup import escape
+
 from hil.cli.common import console, out, print_json
 from hil.cli.common import fail as _fail
 from hil.errors import EXIT_NOTHING_SOLVED, HilError
@@ -59,10 +61,10 @@ def solve(
                           f"{fix.azimuth_deg:12.7f} {fix.stars_used:5d} {fix.residual_rms_arcsec:6.2f} "
                           f"{fix.mode:>13}" + ("  [yellow]warning[/]" if fix.warnings else ""), highlight=False)
                 for w in fix.warnings:  # e.g. a camera missing: the fix is not what it looks like
-                    out.print(f"{'':>6} [yellow]warning:[/] {w}", highlight=False)
+                    out.print(f"{'':>6} [yellow]warning:[/] {escape(str(w))}", highlight=False)
             else:
                 out.print(f"{fix.sample if fix.sample is not None else '?':>6} {fix.utc or '':24} "
-                          f"[red]not solved:[/] {fix.reason}", highlight=False)
+                          f"[red]not solved:[/] {escape(str(fix.reason))}", highlight=False)
         if not json_out:
             console.print(f"{n_ok} of {n} samples solved" + (f", {n_warn} with warnings" if n_warn else ""))
     except HilError as exc:
