@@ -19,7 +19,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, print_json, refuse_existing, say, sub_app
+from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, out, print_json, refuse_existing, refuse_options, say,
+                            sub_app)
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -55,6 +56,7 @@ def plan_cmd(
 
 @calibrate_app.command("capture")
 def capture_cmd(
+    ctx: typer.Context,
     plan_file: Path = typer.Option(..., "--plan", help="Calibration plan (TOML, 'hil calibrate plan')."),
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
     mock: bool = typer.Option(True, "--mock/--real", help="The digital twin (default) or the device file's connections."),
@@ -76,6 +78,11 @@ def capture_cmd(
     from hil.device import load_device, nominal_device
     from hil.cli.common import open_devices
 
+    if mock:
+        refuse_options(ctx, ("site", "dov", "reference"), "to the digital twin: its pillar has its own surveyed site, "
+                                                         "deflection data and reference azimuth")
+    else:
+        refuse_options(ctx, ("true_device", "perturb", "seed"), "to real devices (--real): they set the twin's head")
     try:
         plan = load_plan(plan_file)
         for w in plan_warnings(plan):

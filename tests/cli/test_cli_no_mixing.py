@@ -118,3 +118,12 @@ def test_report_to_another_folder_refuses_an_existing_summary(field_session, tmp
     assert run.invoke(app, ["field", "report", str(field_session), "--out", str(dest), "--overwrite"]).exit_code == 0
     # beside its own fix records the summary is rebuilt from them (that is the command's job)
     assert run.invoke(app, ["field", "report", str(field_session)]).exit_code == 0
+
+
+def test_a_twin_calibration_capture_refuses_the_real_devices_survey(tmp_path):
+    r = CliRunner().invoke(app, ["calibrate", "capture", "--plan", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"),
+                                 "--reference-azimuth", "64.4"])
+    assert r.exit_code == 2 and "--reference-azimuth does not apply to the digital twin" in r.output, r.output
+    r = CliRunner().invoke(app, ["calibrate", "capture", "--plan", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"),
+                                 "--real", "--perturb"])
+    assert r.exit_code == 2 and "--perturb does not apply to real devices" in r.output, r.output
