@@ -18,6 +18,7 @@ import re
 import shlex
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -87,6 +88,7 @@ def test_the_readme_block_is_parsed():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(2400)  # some 15 commands, two calibrations among them: minutes on a busy 2-core machine
 def test_every_readme_command_runs_as_printed(tmp_path):
     env = {**os.environ, "MPLBACKEND": "Agg"}
     ran = []
@@ -98,7 +100,9 @@ def test_every_readme_command_runs_as_printed(tmp_path):
             continue
         words = small(words)
         cmd = [str(HIL)] + words[1:]
+        t0 = time.monotonic()
         r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
+        print(f"{time.monotonic() - t0:7.1f} s  {' '.join(words)}")  # shown with -s: where the time goes
         assert r.returncode == 0, f"{line}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
         key = _key(words)
         for rel in PROMISED.get(key, []):
