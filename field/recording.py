@@ -408,6 +408,17 @@ def recording_status(path) -> dict:
             "readable_bytes": scan["complete_bytes"], "torn_bytes": scan["torn"]}
 
 
+def store_chunks(reader) -> list:
+    """The chunks of an RrdReader's recording store; none when the file holds no recording store
+    yet (cut after the blueprint's messages, before the recording's first)."""
+    try:
+        return list(reader.stream())
+    except ValueError as exc:
+        if "No recording store" in str(exc):
+            return []
+        raise
+
+
 def _chunks(path: Path) -> list:
     """The chunks of one RRD file, with rerun's reader; a torn file up to its last complete
     message (fed to the reader from memory, so a full disk does not stop it)."""
@@ -431,7 +442,7 @@ def _chunks(path: Path) -> list:
         if fd is not None:
             try:
                 os.write(fd, prefix)
-                return list(RrdReader(f"/proc/self/fd/{fd}").stream())
+                return store_chunks(RrdReader(f"/proc/self/fd/{fd}"))
             finally:
                 os.close(fd)
         import tempfile
@@ -439,7 +450,7 @@ def _chunks(path: Path) -> list:
         with tempfile.NamedTemporaryFile(suffix=".rrd") as tmp:
             tmp.write(prefix)
             tmp.flush()
-            return list(RrdReader(tmp.name).stream())
+            return store_chunks(RrdReader(tmp.name))
 
 
 def read_recording(path) -> dict[str, dict]:

@@ -82,7 +82,7 @@ def test_the_calibrated_turn_does_not_depend_on_the_pillars_deflection_data(fiel
                                            "--out", str(tmp_path / "moved.toml"), "--json"])
     assert r.exit_code == 0, r.stderr
     summary = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"{c} in the JSON"))
-    assert r.stdout.count("\n") == 1 and set(summary) == {"cameras", "shared", "gauge", "fit", "crossval", "verdict"}
+    assert r.stdout.count("\n") == 1 and set(summary) == {"cameras", "shared", "gauge", "fit", "crossval"}
     assert summary["gauge"] == "reference" and summary["crossval"] is None
     assert summary["fit"]["samples"] == len((src / "samples.jsonl").read_text().splitlines())
     for name, cam in summary["cameras"].items():

@@ -11,7 +11,7 @@ import warnings
 import numpy as np
 import pytest
 
-from field.recording import read_recording, scan_rrd
+from field.recording import read_recording, scan_rrd, store_chunks
 from field.runner import RunConfig, calibration_tilt_arcsec, field_twin, run_twin_session
 from field.summary import read_fixes
 from field_records import assert_recording_matches, check_records, check_summary, start_realtime, wait_lines
@@ -191,7 +191,7 @@ def test_recording_cut_anywhere_reads_up_to_its_last_complete_message(tmp_path):
             ref.write_bytes(data[:b])
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # no footer: rerun scans it
-                for ch in RrdReader(str(ref)).stream():
+                for ch in store_chunks(RrdReader(str(ref))):  # none before the recording store's first message
                     ent = ch.entity_path.lstrip("/")
                     if not ch.is_static and "sample" in ch.timeline_names and ent in entities:
                         want |= {(ent, int(k)) for k in ch.to_record_batch().column("sample").to_pylist()}
