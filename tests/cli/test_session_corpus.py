@@ -244,5 +244,7 @@ def test_replay_on_a_broken_session_says_why_and_exits_by_what_it_solved(good, t
     assert [x["ok"] for x in recs] == [False, True, True, True]
     assert "not valid JSON" in recs[0]["reason"] and any("leaves the session folder" in w for w in recs[2]["warnings"])
     _raw(lambda b: b.replace(b"{", b"["))(folder)
-    r = _invoke(["field", "replay", str(folder)])
+    r = _invoke(["field", "replay", str(folder)])  # the first replay's result is not replaced silently
+    assert r.exit_code == EXIT_BAD_INPUT and "--overwrite" in r.output, r.output
+    r = _invoke(["field", "replay", str(folder), "--overwrite"])
     assert r.exit_code == EXIT_NOTHING_SOLVED and "no sample was solved" in r.output
