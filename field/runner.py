@@ -1263,20 +1263,31 @@ def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]
     return cal, path
 
 
-def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None) -> dict:
+def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None,
+                   workers: int = 1, scheduler: str | None = None, client=None, bar: bool = False) -> dict:
     """Re-solve every recorded sample of a session (e.g. with a new calibration) as the runner
     did (:mod:`hil.resolve`: the site prior first, tracking after), into ``out`` (default
     ``FOLDER/replay``): fixes.jsonl and the summary. ``device``: a Device or device file
-    (default: the session's). Returns the summary."""
+    (default: the session's). ``workers``, ``scheduler`` or a Dask ``client``: solved in chunks
+    on Dask (:mod:`hil.replay`), the same records; ``bar``: a progress bar on stderr. Returns
+    the summary."""
     from field import summary as summ
+    from hil.replay import solve_sessions
     from hil.resolve import solve_session_lines
 
     session = Session(folder)
     dest = Path(out) if out is not None else session.folder / "replay"
     dest.mkdir(parents=True, exist_ok=True)
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)
+    if solver is not None:
+        lines = solve_session_lines(folder, device, solver=solver, progress=progress)
+    else:
+        lines = ((line, fix) for _, line, fix in solve_sessions([folder], device, workers=workers, scheduler=scheduler,
+                                                                  client=client, progress=bar))
     try:
-        for line, fix in solve_session_lines(folder, device, solver=solver, progress=progress):
+        for line, fix in lines:
+            if solver is None and progress is not None:
+                progress(fix)
             fixes.write(fix_line(fix, line))
     finally:
         fixes.close()

@@ -218,6 +218,7 @@ class ApparentSky:
         self._cache_tt: Optional[float] = None
         self._cache_cirs: Optional[np.ndarray] = None
         self._cache_ctx = None
+        self._cache_utc = None  # the UTC (two-part JD) the cache was computed at
         self._c2t_utc: Optional[Tuple[float, float]] = None  # the last UTC's Earth rotation
         self._c2t = None
         self._c2t_warnings: list = []
@@ -267,7 +268,21 @@ class ApparentSky:
             cirs, ctx = self._cirs(tt1, tt2)
             cirs.setflags(write=False)
             self._cache_tt, self._cache_cirs, self._cache_ctx = tt, cirs, ctx
+            self._cache_utc = tuple(float(x) for x in as_utc_jd(jd_utc))
         return self._cache_cirs
+
+    @property
+    def cache_anchor(self) -> Optional[Tuple[float, float]]:
+        """The UTC (two-part JD) the cached CIRS directions were computed at, or None: with
+        the tracking prior, the state a re-solve carries from one sample to the next."""
+        return self._cache_utc
+
+    def set_cache_anchor(self, jd_utc) -> None:
+        """Empty the cache, then (``jd_utc`` not None) fill it at ``jd_utc``: a re-solve that
+        starts in the middle of a session sets the anchor the whole run would have had."""
+        self._cache_tt = self._cache_cirs = self._cache_ctx = self._cache_utc = None
+        if jd_utc is not None:
+            self.cirs_unit(tuple(jd_utc))
 
     def earth_orientation(self, jd_utc) -> EOP:
         """The EOP (UT1-UTC, x_p, y_p) used at UTC ``jd_utc``."""

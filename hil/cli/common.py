@@ -16,6 +16,9 @@ from rich.markup import escape
 SEED_DEFAULT = 1
 #: The help text of ``--overwrite`` on every command that writes a folder or a device file.
 OVERWRITE_HELP = "Replace what --out already holds (without it an existing result is refused)."
+#: ``--workers`` and ``--scheduler`` of every command that runs on Dask (hil.parallel).
+WORKERS = typer.Option(1, "--workers", help="Worker processes; > 1 runs on a local Dask cluster.")
+SCHEDULER = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:port).")
 
 console = Console(stderr=True, soft_wrap=True, highlight=False)
 out = Console(soft_wrap=True, highlight=False)

@@ -26,7 +26,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, print_json, sub_app
+from hil.cli.common import SCHEDULER, WORKERS, console, out, print_json, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import (EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_STOPPED, EXIT_TERMINATED, HilError,
                         WriteError)
@@ -362,31 +362,46 @@ def load_or_none(path: Optional[Path]):
 
 @field_app.command("replay")
 def replay(
-    session: Path = typer.Argument(..., help="Session folder of a field run."),
+    sessions: list[Path] = typer.Argument(..., help="Session folder(s) of field runs (e.g. night-*/)."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file to solve with (default: the session's)."),
     out_dir: Optional[Path] = typer.Option(None, "--out",
-                                           help="Where the new fixes and summary go (default SESSION/replay)."),
+                                           help="Where the new fixes and summary go (default SESSION/replay; "
+                                                "one session only)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    workers: int = WORKERS,
+    scheduler: Optional[str] = SCHEDULER,
 ):
-    """Re-solve every recorded sample (e.g. with a new calibration) and summarise."""
-    from field.runner import replay_session
+    """Re-solve every recorded sample (e.g. with a new calibration) and summarise, session by
+    session. --workers/--scheduler give the same fixes as one process (hil.replay)."""
+    from contextlib import nullcontext
 
+    from field.runner import replay_session
     from field.summary import SummaryNotWritten
+    from hil.parallel import check_workers, dask_client
 
     code = 0
     try:
-        summary = replay_session(session, device, out=out_dir)
-    except SummaryNotWritten as exc:
-        summary, code = exc.summary, EXIT_STOPPED
-        console.print(f"[red]error:[/] {exc}", highlight=False)
+        if out_dir is not None and len(sessions) > 1:
+            raise HilError(f"--out is for one session; {len(sessions)} were given (each replay goes to SESSION/replay)")
+        check_workers(workers)
+        parallel = scheduler is not None or workers > 1
+        with (dask_client(workers, scheduler) if parallel else nullcontext()) as client:
+            for session in sessions:
+                try:
+                    summary = replay_session(session, device, out=out_dir, client=client, bar=True)
+                except SummaryNotWritten as exc:
+                    summary, code = exc.summary, EXIT_STOPPED
+                    console.print(f"[red]error:[/] {exc}", highlight=False)
+                if len(sessions) > 1 and not json_out:
+                    console.print(f"[bold]{session}[/]", highlight=False)
+                _print_summary(summary, json_out)
+                if not summary["fixes_solved"]:
+                    console.print(f"[red]{session}: no sample was solved[/]", highlight=False)
+                    code = code or EXIT_NOTHING_SOLVED
     except WriteError as exc:
         _fail(exc, EXIT_STOPPED)
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
-    _print_summary(summary, json_out)
-    if not summary["fixes_solved"]:
-        console.print("[red]no sample was solved[/]", highlight=False)
-        code = code or EXIT_NOTHING_SOLVED
     raise typer.Exit(code)
 
 

@@ -21,7 +21,7 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, refuse_existing, say, sub_app
+from hil.cli.common import OVERWRITE_HELP, SCHEDULER, SEED_DEFAULT, WORKERS, console, out, refuse_existing, say, sub_app
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -32,8 +32,6 @@ TRIALS = typer.Option(10000, "--trials", "-n", help="Trials per scenario (the pa
 SEED = typer.Option(SEED_DEFAULT, "--seed", help="Seed of all random draws (results do not depend on --workers).")
 OUT = typer.Option(Path("montecarlo-out"), "--out", help="Folder for the report, tables and figures.")
 OVERWRITE = typer.Option(False, "--overwrite", help=OVERWRITE_HELP)
-WORKERS = typer.Option(1, "--workers", help="Worker processes; > 1 runs on a local Dask cluster.")
-SCHEDULER = typer.Option(None, "--scheduler", help="Address of an existing Dask scheduler (tcp://host:port).")
 LATITUDE = typer.Option("sphere", "--latitude", help="Latitude draw: sphere (uniform on the sphere) or uniform "
                                                      "(uniform in latitude, as the paper's text says).")
 

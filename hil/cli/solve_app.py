@@ -12,22 +12,28 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import console, out, print_json
+from hil.cli.common import SCHEDULER, WORKERS, console, out, print_json
 from hil.cli.common import fail as _fail
 from hil.errors import EXIT_NOTHING_SOLVED, HilError
 
 
 def solve(
-    session: Path = typer.Argument(..., help="Session folder (session.json + samples.jsonl + frames/)."),
+    sessions: list[Path] = typer.Argument(..., help="Session folder(s) (session.json + samples.jsonl + frames/), "
+                                          "e.g. night-*/: solved one after the other."),
     json_out: bool = typer.Option(False, "--json", help="One fix record (JSON) per line instead of a table."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file to use instead of the session's."),
     dov: Optional[tuple[float, float]] = typer.Option(None, "--dov", help="Deflection of the vertical xi eta (arcsec)."),
     dov_grid: Optional[Path] = typer.Option(None, "--dov-grid", help="Deflection grid file (lat lon xi eta)."),
     iers: Optional[Path] = typer.Option(None, "--iers", help="IERS finals2000A file (default: astropy-iers-data's)."),
     refraction: str = typer.Option("refco", "--refraction", help="Refraction model: refco (ERFA) or bennett."),
+    workers: int = WORKERS,
+    scheduler: Optional[str] = SCHEDULER,
 ):
-    """Solve every sample of a session: latitude, longitude and azimuth per sample (fix records)."""
-    from hil.resolve import solve_session
+    """Solve every sample of a session: latitude, longitude and azimuth per sample (fix records).
+
+    With several sessions, JSON records carry the folder as ``session`` and the table has a
+    heading per session. ``--workers``/``--scheduler`` give the same records (hil.replay)."""
+    from hil.replay import solve_sessions
     from hil.device import load_device
     from hil.session import Session
     from hil.dov import load_deflection
@@ -39,21 +45,26 @@ def solve(
             raise HilError(f"--refraction must be refco or bennett, not {refraction!r}")
         dov_src = load_deflection(dov_grid) if dov_grid else (load_deflection(dov) if dov else None)
         eop = EarthOrientation.from_finals(iers) if iers else None
-        Session(session)  # a bad folder or device file is reported before any output
+        for session in sessions:
+            Session(session)  # a bad folder or device file is reported before any output
         if device is not None:
             load_device(device)
-        fixes = solve_session(session, device, dov=dov_src, eop=eop,
-                              options=SolverOptions(refraction_model=refraction))
+        fixes = solve_sessions(sessions, device, dov=dov_src, eop=eop, workers=workers, scheduler=scheduler,
+                               options=SolverOptions(refraction_model=refraction), progress=True)
         n_ok = n = n_warn = 0
-        if not json_out:
-            out.print(f"{'sample':>6} {'utc':24} {'lat_deg':>12} {'lon_deg':>13} {'azimuth_deg':>12} "
-                      f"{'stars':>5} {'rms_as':>6} {'mode':>13}", highlight=False)
-        for fix in fixes:
+        shown = None
+        for i, _, fix in fixes:
+            if not json_out and shown != i:
+                shown = i
+                if len(sessions) > 1:
+                    out.print(f"{'' if i == 0 else chr(10)}{sessions[i]}", highlight=False)
+                out.print(f"{'sample':>6} {'utc':24} {'lat_deg':>12} {'lon_deg':>13} {'azimuth_deg':>12} "
+                          f"{'stars':>5} {'rms_as':>6} {'mode':>13}", highlight=False)
             n += 1
             n_ok += fix.ok
             n_warn += bool(fix.ok and fix.warnings)
             if json_out:
-                print_json(fix.record())
+                print_json(fix.record() if len(sessions) == 1 else {"session": str(sessions[i]), **fix.record()})
             elif fix.ok:
                 out.print(f"{fix.sample:>6} {fix.utc or '':24} {fix.lat_deg:12.7f} {fix.lon_deg:13.7f} "
                           f"{fix.azimuth_deg:12.7f} {fix.stars_used:5d} {fix.residual_rms_arcsec:6.2f} "

@@ -11,20 +11,18 @@ group II differ only by their error sources, which sharpens the comparison).
 Execution. ``workers=1`` and no scheduler: in this process. Otherwise on Dask's distributed
 scheduler: ``scheduler="tcp://host:port"`` for an existing cluster, or a ``LocalCluster`` of
 ``workers`` single-threaded processes on 127.0.0.1 without a dashboard (created and closed here),
-or a ``client`` you pass. Each worker process computes the catalogue's apparent places once
+or a ``client`` you pass (:func:`hil.parallel.dask_client`). Each worker process computes the catalogue's apparent places once
 (:func:`hil.montecarlo.sky.field_sky` caches them).
 """
 
 from __future__ import annotations
 
-import logging
-import warnings
-from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from hil.montecarlo.engine import MonteCarloError, Scenario, Trials, simulate_chunk
+from hil.parallel import dask_client, progress_bar
 
 #: Trials per chunk. Part of the reproducibility contract: changing it changes the draws.
 CHUNK_TRIALS = 250
@@ -58,62 +56,12 @@ def _tasks(scenarios, n_trials: int, seed: int):
             for j, size in enumerate(sizes)]
 
 
-@contextmanager
-def _progress(total: int, label: str, enabled: bool):
-    """A rich progress bar on stderr (a no-op advance function when disabled)."""
-    if not enabled:
-        yield lambda k=1: None
-        return
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
-
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=Console(stderr=True), transient=True) as bar:
-        task = bar.add_task(label, total=total)
-        yield lambda k=1: bar.advance(task, k)
-
-
 def _run_local(tasks, advance):
     out = {}
     for i, j, scn, ss, size in tasks:
         out[(i, j)] = simulate_chunk(scn, ss, size)
         advance()
     return out
-
-
-@contextmanager
-def dask_client(workers: int = 2, scheduler: str | None = None, processes: bool = True):
-    """A dask.distributed Client: connected to ``scheduler`` if given, else to a new LocalCluster
-    of ``workers`` single-threaded workers (processes, or threads of this process with
-    ``processes=False``) on 127.0.0.1, dashboard off. Closed on exit.
-
-    A program that starts worker processes must guard its entry point with
-    ``if __name__ == "__main__":`` (Python's spawn start method); the ``hil`` command does.
-    """
-    try:
-        from distributed import Client, LocalCluster
-    except ImportError:
-        raise MonteCarloError("Dask is not installed: pip install 'dask[distributed]' "
-                              "(or run with --workers 1)") from None
-    if scheduler:
-        client = Client(scheduler)
-        try:
-            yield client
-        finally:
-            client.close()
-        return
-    with warnings.catch_warnings():
-        # the scheduler's HTTP server moves off port 8787 when another cluster holds it
-        warnings.filterwarnings("ignore", message="Port .* is already in use")
-        where = {"host": "127.0.0.1"} if processes else {}  # threads talk in-process (no sockets)
-        cluster = LocalCluster(n_workers=int(workers), threads_per_worker=1, processes=processes,
-                               dashboard_address=None, silence_logs=logging.ERROR, **where)
-    client = Client(cluster)
-    try:
-        yield client
-    finally:
-        client.close()
-        cluster.close()
 
 
 def _run_dask(tasks, client, advance):
@@ -143,7 +91,7 @@ def run_many(scenarios, n_trials: int, seed: int = 0, *, workers: int = 1, sched
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise MonteCarloError(f"workers must be an integer >= 1, got {workers!r}")
     tasks = _tasks(scenarios, n_trials, seed)
-    with _progress(len(tasks), label, progress) as advance:
+    with progress_bar(len(tasks), label, progress) as advance:
         if client is not None:
             parts = _run_dask(tasks, client, advance)
         elif scheduler or workers > 1:
