@@ -12,7 +12,8 @@ file it writes (samples.jsonl, replay/fixes.jsonl). The RSS is noted when the co
 reaches 100 and when it reaches N (every sample solved and written, before the summary), and
 the peak at the end (with the summary, which reads the recording back). Bounded memory means
 the RSS at N is about the RSS at 100: growth per 1000 samples is printed beside them.
-``--session DIR`` replays an existing session instead of running one. Linux only (/proc).
+``--session DIR`` replays an existing session instead of running one; ``--no-replay`` only
+runs; ``--run-option=--no-recording`` (repeatable) passes an option to the run. Linux only (/proc).
 """
 
 from __future__ import annotations
@@ -74,6 +75,9 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=1000)
     ap.add_argument("--keep", type=Path, help="Keep the session in this folder (default: a temporary one).")
     ap.add_argument("--session", type=Path, help="Replay this session instead of running one.")
+    ap.add_argument("--no-replay", action="store_true", help="Only the field run.")
+    ap.add_argument("--run-option", action="append", default=[],
+                    help="An extra option of hil field run (repeatable), e.g. --run-option=--no-recording.")
     args = ap.parse_args(argv)
     hil = [sys.executable, "-m", "hil.cli"]
     rows = []
@@ -83,16 +87,17 @@ def main(argv=None) -> int:
             n = _lines(folder / "samples.jsonl")
         else:
             folder, n = args.keep or Path(tmp) / "night", args.samples
-            run = watch(hil + ["field", "run", "--mock", "--samples", str(n), "--no-live", "--out", str(folder)],
-                        folder / "samples.jsonl", n)
-            rows.append(("hil field run --mock", run))
-        rep = watch(hil + ["field", "replay", str(folder)], folder / "replay" / "fixes.jsonl", n)
-        rows.append(("hil field replay", rep))
-    print(f"{'command':24} {'RSS@100 MiB':>12} {f'RSS@{n} MiB':>13} {'growth/1000':>12} {'peak MiB':>9} {'wall s':>7}")
+            run = watch(hil + ["field", "run", "--mock", "--samples", str(n), "--no-live", "--out", str(folder),
+                               *args.run_option], folder / "samples.jsonl", n)
+            rows.append((" ".join(["hil field run --mock", *args.run_option]), run))
+        if not args.no_replay:
+            rep = watch(hil + ["field", "replay", str(folder)], folder / "replay" / "fixes.jsonl", n)
+            rows.append(("hil field replay", rep))
+    print(f"{'command':36} {'RSS@100 MiB':>12} {f'RSS@{n} MiB':>13} {'growth/1000':>12} {'peak MiB':>9} {'wall s':>7}")
     for name, r in rows:
         a, b = r["rss_mib"].get(100, float("nan")), r["rss_mib"].get(n, float("nan"))
         growth = (b - a) / max(n - 100, 1) * 1000
-        print(f"{name:24} {a:12.1f} {b:13.1f} {growth:12.1f} {r['peak_mib']:9.1f} {r['wall_s']:7.1f}")
+        print(f"{name:36} {a:12.1f} {b:13.1f} {growth:12.1f} {r['peak_mib']:9.1f} {r['wall_s']:7.1f}")
     return 0
 
 
