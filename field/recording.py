@@ -47,12 +47,15 @@ the sensors (tabs) and the device log.
 
 from __future__ import annotations
 
+import itertools
 import math
+import mmap
 import os
 import re
 import struct
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -375,43 +378,64 @@ def recording_status(path) -> dict:
     path = Path(path)
     if not path.exists():
         return {"file": path.name, "bytes": 0, "complete": False, "readable_bytes": 0, "torn_bytes": 0}
-    scan = scan_rrd(path.read_bytes())
+    with _mapped(path) as data:
+        scan = scan_rrd(data)
     return {"file": path.name, "bytes": scan["bytes"], "complete": scan["ended"],
             "readable_bytes": scan["complete_bytes"], "torn_bytes": scan["torn"]}
 
 
-def _chunks(path: Path) -> list:
-    """The chunks of one RRD file, with rerun's reader; a torn file up to its last complete
-    message (fed to the reader from memory, so a full disk does not stop it)."""
+@contextmanager
+def _mapped(path: Path):
+    """The bytes of ``path`` mapped read-only (not copied into memory: a night's recording is
+    gigabytes); b"" for an empty file."""
+    with open(path, "rb") as fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            yield b""
+            return
+        with mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as data:
+            yield data
+
+
+def _chunks(path: Path):
+    """The chunks of one RRD file, one at a time (memory does not grow with the recording), with
+    rerun's reader; a torn file up to its last complete message (fed to the reader from memory,
+    so a full disk does not stop it)."""
     import warnings
 
     from rerun.chunk import RrdReader
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "no footer" on a killed run's file: it is read by a scan
-        data = path.read_bytes()
-        scan = scan_rrd(data)
-        if scan["ended"]:
-            try:
-                return list(RrdReader(str(path)).stream())
-            except (RuntimeError, ValueError):
-                pass  # a damaged footer: read the messages before it, as below
-        if scan["messages"] == 0:
-            return []
-        prefix = data[:scan["complete_bytes"]]
+        with _mapped(path) as data:
+            scan = scan_rrd(data)
+            done = 0  # chunks given before a damaged footer stopped the reader
+            if scan["ended"]:
+                try:
+                    for ch in RrdReader(str(path)).stream():
+                        done += 1
+                        yield ch
+                    return
+                except (RuntimeError, ValueError):
+                    pass  # a damaged footer: read the messages before it, as below
+            if scan["messages"] == 0:
+                return
+            prefix = data[:scan["complete_bytes"]]
         fd = os.memfd_create("rrd-prefix") if hasattr(os, "memfd_create") else None
         if fd is not None:
             try:
                 os.write(fd, prefix)
-                return list(RrdReader(f"/proc/self/fd/{fd}").stream())
+                del prefix
+                yield from itertools.islice(RrdReader(f"/proc/self/fd/{fd}").stream(), done, None)
             finally:
                 os.close(fd)
+            return
         import tempfile
 
         with tempfile.NamedTemporaryFile(suffix=".rrd") as tmp:
             tmp.write(prefix)
             tmp.flush()
-            return list(RrdReader(tmp.name).stream())
+            del prefix
+            yield from itertools.islice(RrdReader(tmp.name).stream(), done, None)
 
 
 def read_recording(path) -> dict[str, dict]:
