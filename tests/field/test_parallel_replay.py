@@ -3,8 +3,9 @@
 Two twin sessions: a four-position night of 130 samples (the turntable moves between positions,
 the apparent-place cache is refilled every 61 s, so chunk boundaries fall before, on and after
 both) and a reversal night with device faults (samples solved without a camera) and the frames
-of samples 19, 20 and 39 deleted (not solved, on both sides of chunk boundaries). Every record is compared as JSON text, byte for byte, without ``timings_ms`` (wall
-clock: it differs between two runs in one process too). Small chunks (20 samples) put many
+of samples 19, 20 and 39 deleted (not solved, on both sides of chunk boundaries). Every record
+is compared as JSON text, byte for byte, without ``timings_ms`` (wall clock: it differs between
+two runs in one process too). Small chunks (20 samples) put many
 boundaries in each session; a warm-up of 0 makes every chunk's state wrong, so the exact
 re-solve is exercised too.
 """
