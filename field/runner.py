@@ -1285,14 +1285,18 @@ def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]
     return cal, path
 
 
-def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None) -> dict:
+def replay_session(folder, device=None, *, out=None, solver: Solver | None = None, progress=None,
+                   workers: int = 1, scheduler: str | None = None, client=None, bar: bool = False) -> dict:
     """Re-solve every recorded sample of a session (e.g. with a new calibration) as the runner
     did (:mod:`hil.resolve`: the site prior first, tracking after), into ``out`` (default
     ``FOLDER/replay``): fixes.jsonl and the summary. ``device``: a Device or device file
     (default: the session's), copied into ``out`` as device.toml, so that the replay folder says
-    what it was solved with. Returns the summary."""
+    what it was solved with. ``workers``, ``scheduler`` or a Dask ``client``: solved in chunks on
+    Dask (:mod:`hil.replay`), the same records; ``bar``: a progress bar on stderr. Returns the
+    summary."""
     from field import summary as summ
     from hil.device import save_device
+    from hil.replay import solve_sessions
     from hil.resolve import solve_session_lines
     from hil.session import MAX_DEVICE_BYTES, read_regular, write_atomic
 
@@ -1311,8 +1315,15 @@ def replay_session(folder, device=None, *, out=None, solver: Solver | None = Non
         write_atomic(dest / DEVICE_TOML, read_regular(source, MAX_DEVICE_BYTES, "device file"),
                      "could not copy the device file")
     fixes = JsonLines(dest / FIXES, append=False, sync_every=100)
+    if solver is not None:
+        lines = solve_session_lines(folder, device, solver=solver, progress=progress)
+    else:
+        lines = ((line, fix) for _, line, fix in solve_sessions([folder], device, workers=workers, scheduler=scheduler,
+                                                                  client=client, progress=bar))
     try:
-        for line, fix in solve_session_lines(folder, device, solver=solver, progress=progress):
+        for line, fix in lines:
+            if solver is None and progress is not None:
+                progress(fix)
             fixes.write(fix_line(fix, line))
     finally:
         fixes.close()

@@ -26,8 +26,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, given_options, out, print_json, refuse_existing,
-                            refuse_options, say, sub_app)
+from hil.cli.common import (OVERWRITE_HELP, SCHEDULER, SEED_DEFAULT, WORKERS, console, given_options, out, print_json,
+                            refuse_existing, refuse_options, say, sub_app)
 from hil.cli.common import fail as _fail
 from hil.errors import (EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_STOPPED, EXIT_TERMINATED, HilError,
                         WriteError)
@@ -383,34 +383,51 @@ def load_or_none(path: Optional[Path]):
 
 @field_app.command("replay")
 def replay(
-    session: Path = typer.Argument(..., help="Session folder of a field run."),
+    sessions: list[Path] = typer.Argument(..., help="Session folder(s) of field runs (e.g. night-*/)."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file to solve with (default: the session's)."),
     out_dir: Optional[Path] = typer.Option(None, "--out",
-                                           help="Where the new fixes and summary go (default SESSION/replay)."),
+                                           help="Where the new fixes and summary go (default SESSION/replay; "
+                                                "one session only)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
+    workers: int = WORKERS,
+    scheduler: Optional[str] = SCHEDULER,
 ):
-    """Re-solve every recorded sample (e.g. with a new calibration) and summarise; the folder gets a
-    copy of the device file it was solved with."""
+    """Re-solve every recorded sample (e.g. with a new calibration) and summarise, session by
+    session; each replay folder gets a copy of the device file it was solved with.
+    --workers/--scheduler give the same fixes as one process (hil.replay)."""
+    from contextlib import nullcontext
+
     from field.runner import FIXES, replay_session
     from field.summary import SUMMARY_JSON, SummaryNotWritten
+    from hil.parallel import check_workers, dask_client
 
     code = 0
-    dest = out_dir if out_dir is not None else session / "replay"
-    refuse_existing([dest / FIXES, dest / SUMMARY_JSON, dest / "replay.json"], overwrite)
     try:
-        summary = replay_session(session, device, out=out_dir)
-    except SummaryNotWritten as exc:
-        summary, code = exc.summary, EXIT_STOPPED
-        say(exc, "error", "red")
+        if out_dir is not None and len(sessions) > 1:
+            raise HilError(f"--out is for one session; {len(sessions)} were given (each replay goes to SESSION/replay)")
+        for session in sessions:
+            dest = out_dir if out_dir is not None else session / "replay"
+            refuse_existing([dest / FIXES, dest / SUMMARY_JSON, dest / "replay.json"], overwrite)
+        check_workers(workers)
+        parallel = scheduler is not None or workers > 1
+        with (dask_client(workers, scheduler) if parallel else nullcontext()) as client:
+            for session in sessions:
+                try:
+                    summary = replay_session(session, device, out=out_dir, client=client, bar=True)
+                except SummaryNotWritten as exc:
+                    summary, code = exc.summary, EXIT_STOPPED
+                    say(exc, "error", "red")
+                if len(sessions) > 1 and not json_out:
+                    console.print(str(session), style="bold", markup=False, highlight=False)
+                _print_summary(summary, json_out)
+                if not summary["fixes_solved"]:
+                    say(f"{session}: no sample was solved", "error", "red")
+                    code = code or EXIT_NOTHING_SOLVED
     except WriteError as exc:
         _fail(exc, EXIT_STOPPED)
     except (HilError, ValueError, FileNotFoundError) as exc:
         _fail(exc)
-    _print_summary(summary, json_out)
-    if not summary["fixes_solved"]:
-        console.print("[red]no sample was solved[/]", highlight=False)
-        code = code or EXIT_NOTHING_SOLVED
     raise typer.Exit(code)
 
 
