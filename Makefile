@@ -22,7 +22,7 @@ demo: $(STAMP)
 # (pytest-xdist); tests sharing an expensive fixture stay on one worker (tests/conftest.py).
 test: $(STAMP)
 	$(VENV)/bin/lint-imports
-	$(VENV)/bin/pytest -q -p no:cacheprovider -n auto --dist loadgroup
+	$(VENV)/bin/pytest -q -p no:cacheprovider -n auto --dist loadgroup --durations=15
 
 bench: $(STAMP)
 	$(PY) -m pip install --quiet -e ".[bench]"

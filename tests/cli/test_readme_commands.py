@@ -2,7 +2,8 @@
 command line") is run, in that order, in one empty folder, and must exit 0 and write what it
 promises.
 
-The rule for the size (the README states it under the block): ``hil field run`` gets
+The rule for the size (the README states it under the block): ``hil field calibrate`` gets
+``--positions 4 --frames 5``, ``hil field run`` gets
 ``--samples 8``, ``hil capture`` ``--samples 4`` (replacing the printed count) and ``hil
 montecarlo paper`` ``--trials 200 --no-diagnosis --no-alternatives``; nothing else is changed.
 Lines that are not run: ``python -m mocks.bench`` (the emulators serve until stopped; their
@@ -27,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[2]
 HIL = Path(sys.executable).with_name("hil")
 
 #: (command words) -> options put in place of the printed ones (the small size).
-SMALL = {("field", "run"): {"--samples": "8"}, ("capture",): {"--samples": "4"},
+SMALL = {("field", "calibrate"): {"--positions": "4", "--frames": "5"}, ("field", "run"): {"--samples": "8"}, ("capture",): {"--samples": "4"},
          ("montecarlo", "paper"): {"--trials": "200", "--no-diagnosis": None, "--no-alternatives": None}}
 #: Lines not run, by their first words, and why.
 NOT_RUN = {("python", "-m", "mocks.bench"): "serves the emulators until stopped"}
@@ -109,9 +110,11 @@ def test_every_readme_command_runs_as_printed(tmp_path):
             assert (tmp_path / rel).exists(), f"{line}: {rel} not written"
         if words[1] in ("platesolve",):
             assert json.loads(r.stdout)["ok"] is True
-        if words[1] == "solve":
+        if words[1] == "solve":  # one fix record a recorded sample, of every session named
             fixes = [json.loads(t) for t in r.stdout.splitlines()]
-            assert len(fixes) == 4 and all(f["ok"] for f in fixes)
+            folders = [w for w in words[2:] if (tmp_path / w / "samples.jsonl").is_file()]
+            recorded = sum(len((tmp_path / w / "samples.jsonl").read_text().splitlines()) for w in folders)
+            assert folders and len(fixes) == recorded and all(f["ok"] for f in fixes)
         ran.append(("ran", line))
     assert [line for how, line in ran if how == "not run"] == ["python -m mocks.bench examples/head-uvc-ags-wxt536-esp301.toml"]
     assert json.loads((tmp_path / "night-01" / "summary.json").read_text())["fixes_solved"] == 8

@@ -38,8 +38,8 @@ def nights(tmp_path_factory):
     for line in (b / "samples.jsonl").read_text().splitlines():  # the samples about a boundary lost
         rec = json.loads(line)
         if rec["sample"] in (19, 20, 39):
-            for rel in rec["frames"].values():
-                (b / rel).unlink()
+            for rel in rec["frames"].values():  # PNGs, or one stamps file for the three cameras
+                (b / rel).unlink(missing_ok=True)
     return [a, b]
 
 
