@@ -577,14 +577,16 @@ def _closed_by_peer(sock: socket.socket) -> bool:
         return True
 
 
-class LocalServer:
+class LocalServer(abc.ABC):
     """A server on 127.0.0.1 with ``start()`` / ``stop()``, used as a context manager."""
 
+    @abc.abstractmethod
     def start(self):
-        raise NotImplementedError
+        """Bind and serve in the background; returns ``self``."""
 
+    @abc.abstractmethod
     def stop(self) -> None:
-        raise NotImplementedError
+        """Stop serving and close the socket."""
 
     def __enter__(self):
         return self.start()
