@@ -3,7 +3,7 @@ command line") is run, in that order, in one empty folder, and must exit 0 and w
 promises.
 
 The rule for the size (the README states it under the block): ``hil field calibrate`` gets
-``--positions 4 --frames 5``, ``hil field run`` gets
+``--positions 4 --frames 5``, so does ``hil calibrate plan``, ``hil field run`` gets
 ``--samples 8``, ``hil capture`` ``--samples 4`` (replacing the printed count) and ``hil
 montecarlo paper`` ``--trials 200 --no-diagnosis --no-alternatives``; nothing else is changed.
 Lines that are not run: ``python -m mocks.bench`` (the emulators serve until stopped; their
@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[2]
 HIL = Path(sys.executable).with_name("hil")
 
 #: (command words) -> options put in place of the printed ones (the small size).
-SMALL = {("field", "calibrate"): {"--positions": "4", "--frames": "5"}, ("field", "run"): {"--samples": "8"}, ("capture",): {"--samples": "4"},
+SMALL = {("field", "calibrate"): {"--positions": "4", "--frames": "5"}, ("calibrate", "plan"): {"--positions": "4", "--frames": "5"},
+         ("field", "run"): {"--samples": "8"}, ("capture",): {"--samples": "4"},
          ("montecarlo", "paper"): {"--trials": "200", "--no-diagnosis": None, "--no-alternatives": None}}
 #: Lines not run, by their first words, and why.
 NOT_RUN = {("python", "-m", "mocks.bench"): "serves the emulators until stopped"}

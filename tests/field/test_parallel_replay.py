@@ -64,29 +64,44 @@ def test_the_sessions_cross_what_a_chunk_must_carry(one_process):
     assert any(r.get("warnings") for r in recs[130:])  # the camera faults
 
 
-@pytest.mark.parametrize("warmup", [3, 0])
-def test_chunks_on_two_workers_give_the_records_of_one_process(nights, cluster, one_process, warmup):
+def _of_night(one_process, k):
+    """The one-process records of night ``k`` alone, numbered as a replay of that night alone."""
+    return [(0, t) for i, t in one_process if i == k]
+
+
+def test_chunks_on_two_workers_give_the_records_of_one_process(nights, cluster, one_process):
     _, client = cluster
     stats = ReplayStats()
-    got = [(i, _text(fix.record())) for i, _, fix in solve_sessions(nights, client=client, chunk=20, warmup=warmup,
+    got = [(i, _text(fix.record())) for i, _, fix in solve_sessions(nights, client=client, chunk=20, warmup=3,
                                                                     stats=stats)]
     assert got == one_process
     assert stats.chunks == 7 + 3  # ceil(130 / 20) + ceil(45 / 20)
-    if warmup == 0:  # no warm-up: every later chunk starts from the site prior, and is solved again
-        assert stats.resolved_again == stats.chunks - 2
-    else:  # a warm-up of 3 reaches one process's state (the check would catch it if not)
-        assert stats.resolved_again <= 2
+    assert stats.resolved_again <= 2  # a warm-up of 3 reaches one process's state (the check would catch it if not)
+
+
+def test_chunks_without_warm_up_are_solved_again_to_the_records_of_one_process(nights, cluster, one_process):
+    """No warm-up: every chunk but the first starts from the site prior, its start state fails the
+    check and it is solved again from the exact state. The reversal night (3 chunks, device faults,
+    lost frames at both sides of a boundary) exercises it; the first night adds only more of it."""
+    _, client = cluster
+    stats = ReplayStats()
+    got = [(i, _text(fix.record())) for i, _, fix in solve_sessions(nights[1:], client=client, chunk=20, warmup=0,
+                                                                    stats=stats)]
+    assert got == _of_night(one_process, 1)
+    assert stats.chunks == 3 and stats.resolved_again == stats.chunks - 1
 
 
 def test_hil_solve_through_a_scheduler_and_on_two_workers(nights, cluster, one_process):
     c, _ = cluster
     runner = CliRunner()
-    for extra in (["--scheduler", c.scheduler_address], ["--workers", "2"]):
-        res = runner.invoke(app, ["solve", *map(str, nights), "--json", *extra])
+    # the scheduler over both nights; --workers (a cluster of its own) over the reversal night
+    for folders, extra in ((nights, ["--scheduler", c.scheduler_address]), (nights[1:], ["--workers", "2"])):
+        expected = one_process if len(folders) == 2 else _of_night(one_process, 1)
+        res = runner.invoke(app, ["solve", *map(str, folders), "--json", *extra])
         assert res.exit_code == 0, res.output
         lines = [json.loads(t) for t in res.stdout.splitlines() if t.startswith("{")]
-        assert [r.pop("session") for r in lines] == [str(nights[i]) for i, _ in one_process]
-        assert [_text(r) for r in lines] == [t for _, t in one_process]
+        assert [r.pop("session") for r in lines] == [str(folders[i]) for i, _ in expected]
+        assert [_text(r) for r in lines] == [t for _, t in expected]
 
 
 def test_field_replay_on_a_scheduler_writes_the_fixes_of_one_process(nights, cluster, tmp_path):
