@@ -1,9 +1,9 @@
 """Capture plans for a star-field calibration: turntable positions, frames, dwell, weather limits.
 
 A plan is a TOML file that :mod:`calibration.capture` reads. It is the one plan format of
-:func:`hil.capture.plan_steps` (its ``[[position]]`` tables, ``turntable_deg`` and ``samples``,
-are read by the same code), with a ``[calibration]`` table that ``hil capture`` and
-``hil field run`` ignore, so one file runs under every command::
+:mod:`hil.plan` (read by :func:`hil.plan.read_plan`, which also checks this module's sections),
+with a ``[calibration]`` table that ``hil capture`` and ``hil field run`` ignore, so one file runs
+under every command::
 
     name = "calibration, 8 positions"
 
@@ -23,8 +23,6 @@ are read by the same code), with a ``[calibration]`` table that ``hil capture`` 
     [[position]]
     turntable_deg = 180.0
     ...
-
-(hil.capture.load_plan rejects the extra table, so a calibration plan is read here.)
 
 What a good plan is (:func:`plan_warnings`), and why (calibration.fit, step 6): the turntable
 axis, which defines the body frame's Z and so separates the inclinometer bias from the mounts,
@@ -47,10 +45,10 @@ from pathlib import Path
 
 import tomli_w
 
-from hil.capture import PlanStep, plan_steps
 from hil.device import Device
 from hil.errors import InputError
-from hil.tomlcheck import Field, check_table, read_toml
+from hil.plan import PlanStep, read_plan
+from hil.tomlcheck import Field
 
 
 class PlanError(InputError):
@@ -131,7 +129,7 @@ class CalibrationPlan:
         return int(sum(self.frames))
 
     def steps(self) -> list[PlanStep]:
-        """The plan as :class:`hil.capture.PlanStep` (turntable angle and sample count)."""
+        """The plan as :class:`hil.plan.PlanStep` (turntable angle and sample count)."""
         return [PlanStep(float(a), int(n)) for a, n in zip(self.positions, self.frames)]
 
     def to_dict(self) -> dict:
@@ -212,22 +210,20 @@ _WEATHER_SCHEMA = {"temperature_c": Field("floats", length=2, lo=-100.0, hi=100.
 
 
 def load_plan(path) -> CalibrationPlan:
-    """Read and check a calibration plan (module docstring); PlanError naming file and key."""
+    """Read and check a calibration plan (module docstring, :func:`hil.plan.read_plan`); PlanError
+    naming the file, line and field."""
     path = Path(path)
-    data = read_toml(path, PlanError)
-    raw_cal = data.get("calibration", {})  # not a table: plan_steps below says so, naming the key
-    cal = check_table(raw_cal if isinstance(raw_cal, dict) else {}, _CAL_SCHEMA, "calibration", path, PlanError)
-    steps = plan_steps(data, path, PlanError, default_samples=int(cal.get("frames_per_position", 1)))
-    w = check_table(cal.get("weather", {}), _WEATHER_SCHEMA, "calibration.weather", path, PlanError)
-    angles = [s.turntable_deg for s in steps]
-    frames = [s.samples for s in steps]
+    plan = read_plan(path, PlanError, sections={"calibration": _CAL_SCHEMA, "calibration.weather": _WEATHER_SCHEMA})
+    cal, w = plan.sections["calibration"], plan.sections["calibration.weather"]
+    steps = plan.steps(default_samples=int(cal.get("frames_per_position", 1)))
     try:
         weather = WeatherLimits(**{k: tuple(v) for k, v in w.items()})
-        return CalibrationPlan(tuple(angles), tuple(frames), dwell_s=float(cal.get("dwell_s", 2.0)),
-                               period_s=float(cal.get("period_s", 1.0)), tilt_reads=int(cal.get("tilt_reads", 10)),
-                               weather=weather, name=data.get("name", ""), description=data.get("description", ""))
+        return CalibrationPlan(tuple(s.turntable_deg for s in steps), tuple(s.samples for s in steps),
+                               dwell_s=float(cal.get("dwell_s", 2.0)), period_s=float(cal.get("period_s", 1.0)),
+                               tilt_reads=int(cal.get("tilt_reads", 10)), weather=weather,
+                               name=plan.name or "", description=plan.description)
     except PlanError as exc:
-        raise PlanError(exc.message, file=path, field=exc.field) from None
+        raise PlanError(exc.message, file=path, line=plan.line_of(exc.field), field=exc.field) from None
 
 
 def check_plan(plan: CalibrationPlan, device: Device | None = None) -> None:

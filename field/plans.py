@@ -3,8 +3,8 @@
 Plans
 -----
 A plan is a list of turntable positions with the number of samples taken at each
-(:class:`hil.capture.PlanStep`). Three are built in (:data:`BUILTIN_POSITIONS`), and each is
-also shipped as a plan file in ``field/plans/`` (the TOML of :func:`hil.capture.load_plan`):
+(:class:`hil.plan.PlanStep`). Three are built in (:data:`BUILTIN_POSITIONS`), and each is
+also shipped as a plan file in ``field/plans/`` (the TOML of :mod:`hil.plan`):
 
 * ``single``: every sample at turntable 0 deg, as in the paper's field experiment (section 5);
 * ``reversal``: half at 0 deg, half at 180 deg;
@@ -69,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.capture import PlanFileError, PlanStep, expand_plan, load_plan
+from hil.plan import PlanStep, expand_plan, read_plan
 from hil.dov import astronomic_to_geodetic
 from hil.units import ARCSEC
 
@@ -125,11 +125,11 @@ class Plan:
 
     def angles(self, samples: int | None = None) -> list[float]:
         """The commanded turntable angle (deg) of every sample: one pass, or the plan cycled to
-        ``samples`` (as :func:`hil.capture.expand_plan`)."""
+        ``samples`` (as :func:`hil.plan.expand_plan`)."""
         return [float(a) for a in expand_plan(list(self.steps), samples)]
 
     def to_toml(self) -> str:
-        """The plan as a plan file (hil.capture.load_plan reads it back)."""
+        """The plan as a plan file (:func:`hil.plan.read_plan` reads it back)."""
         lines = [f'name = "{self.name}"']
         if self.description:
             lines.append(f'description = "{self.description}"')
@@ -158,14 +158,11 @@ def builtin_plan(name: str, samples: int = 1000) -> Plan:
 
 
 def load_plan_file(path) -> Plan:
-    """A plan file (TOML, :func:`hil.capture.load_plan`); PlanFileError naming the file and key."""
+    """A plan file (TOML, :func:`hil.plan.read_plan`); PlanFileError naming the file, line and field."""
     path = Path(path)
-    steps = load_plan(path)
-    from hil.tomlcheck import read_toml
-
-    data = read_toml(path, PlanFileError)
-    return Plan(str(data.get("name", path.stem)), tuple(steps), str(data.get("description", "")), str(path),
-                frames=data.get("frames"), full_every=data.get("full_every"))
+    plan = read_plan(path)
+    return Plan(plan.name if plan.name is not None else path.stem, tuple(plan.steps()), plan.description, str(path),
+                frames=plan.frames, full_every=plan.full_every)
 
 
 def resolve_plan(spec=None, samples: int | None = None) -> tuple[Plan, list[float]]:

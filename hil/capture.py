@@ -20,17 +20,8 @@ With a ``truth_source`` (the twin, :class:`mocks.twin.Twin`) session.json gets i
 at the instant the exposures were centred on as the devices' clock knew it (trigger time +
 half the exposure). Tools that solve must not read either.
 
-Plans (TOML, :func:`load_plan`)::
-
-    [[position]]
-    turntable_deg = 0.0
-    samples = 10
-
-    [[position]]
-    turntable_deg = 90.0
-    samples = 10
-
-``samples`` (the total) cycles through the plan; without it the plan runs once.
+A plan is a list of :class:`hil.plan.PlanStep` (the plan file format and its one reader are
+:mod:`hil.plan`); ``samples`` (the total) cycles through the plan, without it the plan runs once.
 """
 
 from __future__ import annotations
@@ -42,77 +33,10 @@ from pathlib import Path
 from typing import Callable
 
 from hil.device import Device
-from hil.errors import DeviceError, InputError
+from hil.errors import DeviceError
+from hil.plan import PlanFileError, PlanStep, expand_plan, load_plan  # noqa: F401  (the capture's plan API)
 from hil.session import SessionWriter
-from hil.stamps import POLICIES
 from hil.timescale import utc_iso
-from hil.tomlcheck import Field, check_table, read_toml
-
-
-class PlanFileError(InputError):
-    """A capture plan (TOML) with a wrong key, type or range."""
-
-
-@dataclass(frozen=True)
-class PlanStep:
-    """One turntable position (deg) and the number of samples taken there."""
-
-    turntable_deg: float
-    samples: int = 1
-
-    def __post_init__(self):
-        if not (isinstance(self.samples, int) and self.samples >= 1):
-            raise ValueError(f"plan step: samples must be an integer >= 1, got {self.samples!r}")
-        if not (isinstance(self.turntable_deg, (int, float)) and abs(self.turntable_deg) <= 3600.0):
-            raise ValueError(f"plan step: turntable_deg must be a number in [-3600, 3600] deg, got {self.turntable_deg!r}")
-
-
-_STEP_SCHEMA = {"turntable_deg": Field("float", required=True, lo=-3600.0, hi=3600.0, unit="deg"),
-                "samples": Field("int", lo=1, hi=10_000_000, unit="samples at this position")}
-
-
-#: The top level of a plan file. One format for every command: ``[[position]]`` tables, a name
-#: and a description; a ``[calibration]`` table (calibration.plan) is read by the calibration
-#: and ignored by ``hil capture`` and ``hil field run``.
-_PLAN_SCHEMA = {"position": Field("tables", required=True), "name": Field("str"), "description": Field("str"),
-                "calibration": Field("table"), "frames": Field("str", choices=POLICIES),
-                "full_every": Field("int", lo=1)}
-
-
-def plan_steps(data: dict, path, error: type[InputError] = None, default_samples: int = 1) -> list[PlanStep]:
-    """The ``[[position]]`` steps of a plan file's parsed TOML ``data``, checked; ``error``
-    (default PlanFileError) names the file, key and expectation."""
-    error = error or PlanFileError
-    top = check_table(data, _PLAN_SCHEMA, "", path, error)
-    if not top["position"]:
-        raise error("at least one [[position]] is needed", file=path, field="position")
-    steps = []
-    for i, table in enumerate(top["position"]):
-        s = check_table(table, _STEP_SCHEMA, f"position[{i}]", path, error)
-        steps.append(PlanStep(float(s["turntable_deg"]), int(s.get("samples", default_samples))))
-    return steps
-
-
-def load_plan(path) -> list[PlanStep]:
-    """Read and check a plan file; PlanFileError naming the file, key and expectation."""
-    path = Path(path)
-    return plan_steps(read_toml(path, PlanFileError), path)
-
-
-def expand_plan(plan: list[PlanStep] | None, samples: int | None) -> list[float | None]:
-    """Turntable angle (or None: don't move) of each sample: the plan cycled to ``samples``."""
-    if plan is None:
-        if samples is None or samples < 1:
-            raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
-        return [None] * int(samples)
-    if not plan:
-        raise ValueError("a plan needs at least one step")
-    one_pass = [float(s.turntable_deg) for s in plan for _ in range(s.samples)]
-    if samples is None:
-        return one_pass
-    if samples < 1:
-        raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
-    return [one_pass[k % len(one_pass)] for k in range(int(samples))]
 
 
 @dataclass

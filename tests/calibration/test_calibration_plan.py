@@ -32,8 +32,13 @@ def test_plan_file_round_trip_reversals_and_checks(tmp_path):
         check_plan(CalibrationPlan((0.0, 180.0), (5, 5), dwell_s=1.0), limited)
     bad = tmp_path / "bad.toml"
     bad.write_text("[calibration]\nframes_per_positon = 3\n[[position]]\nturntable_deg = 0.0\n")
-    with pytest.raises(PlanError, match="frames_per_positon"):
+    with pytest.raises(PlanError, match="frames_per_positon") as err:
         load_plan(bad)
+    assert str(err.value).startswith(f"{bad}:2: field 'calibration.frames_per_positon'")
+    bad.write_text("[[position]]\nturntable_deg = 0.0\n[calibration.weather]\nhumidity_pct = [90.0, 10.0]\n")
+    with pytest.raises(PlanError, match="low <= high") as err:
+        load_plan(bad)
+    assert str(err.value).startswith(f"{bad}:4: field 'calibration.weather.humidity_pct'")
     # one plan format: the calibration's file runs under hil capture and hil field run too
     # (they read its [[position]] tables with the same code and ignore [calibration])
     from field.plans import load_plan_file

@@ -179,17 +179,21 @@ def test_plan_file(tmp_path):
     good = tmp_path / "plan.toml"
     good.write_text("[[position]]\nturntable_deg = 0.0\nsamples = 3\n\n[[position]]\nturntable_deg = 90.0\n")
     assert load_plan(good) == [PlanStep(0.0, 3), PlanStep(90.0, 1)]
-    for text, key, expected in (
-        ("[[position]]\nangle_deg = 0.0\n", "position[0].angle_deg", "expected one of: samples, turntable_deg"),
-        ("[[position]]\nturntable_deg = 0.0\nsamples = 0\n", "position[0].samples", "[1, 10000000]"),
-        ("[[position]]\nturntable_deg = 'north'\n", "position[0].turntable_deg", "expected a number"),
-        ("name = 'x'\n", "position", "missing"),
+    two = "[[position]]\nturntable_deg = 0.0\n\n[[position]]  # second\nturntable_deg = 90.0\n"
+    for text, key, line, expected in (
+        ("[[position]]\nangle_deg = 0.0\n", "position[0].angle_deg", 2, "expected one of: samples, turntable_deg"),
+        ("[[position]]\nturntable_deg = 0.0\nsamples = 0\n", "position[0].samples", 3, "[1, 10000000]"),
+        ("[[position]]\nturntable_deg = 'north'\n", "position[0].turntable_deg", 2, "expected a number"),
+        (two + "samples = 1.5\n", "position[1].samples", 6, "expected an integer"),
+        ("name = 'x'\nframes = 'most'\n[[position]]\nturntable_deg = 0\n", "frames", 2, "one of"),
+        ("name = 'x'\n", "position", None, "missing"),
     ):
         bad = tmp_path / "bad.toml"
         bad.write_text(text)
         with pytest.raises(PlanFileError) as exc:
             load_plan(bad)
-        assert str(bad) in str(exc.value) and f"field '{key}'" in str(exc.value) and expected in str(exc.value)
+        where = f"{bad}:{line}: " if line else f"{bad}: "
+        assert str(exc.value).startswith(where + f"field '{key}'") and expected in str(exc.value), str(exc.value)
 
 
 def test_utc_stamps():
