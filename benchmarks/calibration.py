@@ -2,9 +2,9 @@
 
 Run ``.venv/bin/python benchmarks/calibration.py [--positions 36] [--frames 5] [--seeds 4]``.
 
-1. **The big solve.** A twin (:func:`calibration.capture.calibration_twin`) whose true head is
+1. **The big solve.** A twin (:func:`calibration.twin.calibration_twin`) whose true head is
    off the nominal one by the sizes the calibration is specified for
-   (:func:`calibration.capture.offset_device`, seed ``--seed``) is captured at ``--positions``
+   (:func:`calibration.twin.offset_device`, seed ``--seed``) is captured at ``--positions``
    turntable positions (reversal order) x ``--frames`` frames, and
    :func:`calibration.fit.calibrate_session` solves it. Printed: the number of stars,
    parameters and residuals; the wall time of each stage (the target "solve
@@ -38,7 +38,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from calibration.capture import capture_twin_calibration, offset_device  # noqa: E402
+from calibration.twin import capture_twin_calibration, offset_device  # noqa: E402
 from calibration.fit import FitOptions, calibrate_session  # noqa: E402
 from calibration.gauge import cameras_in_camera_gauge  # noqa: E402
 from calibration.model import field_grid, model_error_arcsec, projection_sigma_arcsec  # noqa: E402

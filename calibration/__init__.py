@@ -6,8 +6,10 @@ with known time and a surveyed site, all frames at once, and says how well it di
 
 * :mod:`calibration.plan` -- the capture plan (turntable positions with reversals, frames,
   dwell, weather limits), a TOML file;
-* :mod:`calibration.capture` -- runs a plan on the devices (the digital twin by default) into a
-  session folder, with live star counts;
+* :mod:`calibration.capture` -- runs a plan on the devices into a session folder, with live
+  star counts;
+* :mod:`calibration.twin` -- the digital twin a calibration is captured from, and the capture
+  from it;
 * :mod:`calibration.model` -- the parameter vector (per camera f, principal point, k1, k2,
   optional p1, p2, the mount as a small rotation about the nominal one; per sample the
   attitude) and the measurement model (paper eqs. 2-4);

@@ -33,7 +33,7 @@ and the budget. What is not: the site, the time, and the night's draws (noise, r
 error, weather, platform drift, wander and vibration), none of them switched off. The head
 sits on the pillar's turntable (``seated``: Z_B along the table axis, the body frame
 calibration.fit defines), and the exposure is the calibration twin's 0.5 s (the paper's
-centroid noise, calibration.capture).
+centroid noise, calibration.twin).
 
 On seeds 1-3 (8 positions x 10 frames, 80 samples, 22-34 s) with an exact reference, the
 head's turn about Z_B goes from -0.94/-0.82/+0.15" (nominal) to -0.14/-0.09/+0.07" (calibrated;
@@ -50,7 +50,8 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.capture import CaptureReport, calibration_twin, capture_calibration
+from calibration.capture import CaptureReport, capture_calibration
+from calibration.twin import calibration_twin
 from calibration.fit import CalibrationResult, FitOptions, calibrate_session
 from calibration.plan import CalibrationPlan, make_plan
 from hil.session import json_ready

@@ -73,7 +73,8 @@ def capture_cmd(
     import numpy as np
     from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from calibration.capture import calibration_twin, capture_calibration, offset_device
+    from calibration.capture import capture_calibration
+    from calibration.twin import calibration_twin, offset_device
     from calibration.plan import load_plan, plan_warnings
     from hil.device import load_device, nominal_device
     from hil.cli.common import open_devices

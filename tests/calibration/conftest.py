@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from calibration.capture import capture_twin_calibration
+from calibration.twin import capture_twin_calibration
 from calibration.fit import calibrate_session
 from calibration.plan import CalibrationPlan, make_plan
 from hil.device import Device, nominal_device

@@ -7,7 +7,8 @@ import json
 import numpy as np
 import pytest
 
-from calibration.capture import calibration_twin, capture_calibration, capture_twin_calibration
+from calibration.capture import capture_calibration
+from calibration.twin import calibration_twin, capture_twin_calibration
 from calibration.fit import CalibrationError, calibrate_session
 from calibration.plan import CalibrationPlan, WeatherLimits
 from calibration.session_data import read_session
