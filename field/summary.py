@@ -154,7 +154,7 @@ def read_fixes(path) -> list[dict]:
 
 def fix_table(session: Session, records: list[dict], lines: dict | None = None) -> FixTable:
     """Join fix records with the session's lines (plan and encoder angles, truth, errors).
-    ``lines``: sample number -> usable Sample (default: read from the session)."""
+    ``lines``: sample number -> usable SampleLine (default: read from the session)."""
     lines = lines if lines is not None else {s.sample: s for s in session.samples() if not s.refused}
     site = session.site or {}
     dov = tuple(site.get("dov_arcsec") or (0.0, 0.0))

@@ -273,8 +273,3 @@ def _tilt_stats(raw: dict, has_tilt: bool, bad) -> tuple[int | None, tuple[float
             scale = 1.0 / math.sqrt(n) if legacy and n else 1.0
             sig = (float(sig[0]) * scale, float(sig[1]) * scale)
     return n, sig
-
-
-
-#: The name the session reader used before :class:`SampleLine`; kept for existing callers.
-Sample = SampleLine

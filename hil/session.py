@@ -11,7 +11,7 @@ Layout::
 :class:`SessionWriter` writes each frame file first, then appends the sample's line and flushes it
 to disk (``fsync``), so a crash or Ctrl-C leaves every line before it whole and each line's frames
 present. :class:`Session` reads a folder back; a malformed line does not stop the others, it
-comes back as a :class:`Sample` with ``errors`` naming the file, line and field.
+comes back as a :class:`hil.sample.SampleLine` with ``errors`` naming the file, line and field.
 
 Reading is confined to the folder: every path a session names (frames, the device file) is
 relative, has no ``..``, resolves (symbolic links followed) inside the folder, and is opened only
@@ -23,7 +23,7 @@ followed. Writing: a file that cannot be written raises :class:`hil.errors.Write
 OSError naming the file), and leaves no partial file or half line behind.
 
 A twin session also carries ``"truth"`` (in session.json and in each line). Tools that solve must
-not read it: :class:`Sample` keeps it in ``truth`` only for the scoring code.
+not read it: :class:`hil.sample.SampleLine` keeps it in ``truth`` only for the scoring code.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ import numpy as np
 
 from hil.device import Device, load_device, save_device
 from hil.errors import SessionError, WriteError
-from hil.sample import (FRAME_UTC_SLACK_S, MET_FIELDS, Sample, SampleLine, _finite, _refused,  # noqa: F401 (re-exported)
+from hil.sample import (FRAME_UTC_SLACK_S, MET_FIELDS, SampleLine, _finite, _refused,  # noqa: F401 (re-exported)
                         _sample_from_line, frame_time_problems, path_problem)
 from hil.timescale import utc_now_iso
 
@@ -374,7 +374,7 @@ class Session:
         read_regular(path, MAX_DEVICE_BYTES, "device file")  # a FIFO or /dev/zero is refused, not read
         return load_device(path)
 
-    def samples(self) -> Iterator[Sample]:
+    def samples(self) -> Iterator[SampleLine]:
         """Every line of samples.jsonl, in order; malformed lines carry their errors, and a line
         that cannot be used at all its ``refused`` reason (a later line that repeats a sample
         number is refused: the first one counts)."""
@@ -404,7 +404,7 @@ class Session:
                     seen[s.sample] = lineno
             yield s
 
-    def frame(self, sample: Sample, camera: str) -> np.ndarray:
+    def frame(self, sample: SampleLine, camera: str) -> np.ndarray:
         """The frame of ``camera`` in ``sample``; SessionError naming the file if absent or bad,
         or the line and field when the line's path or time stamp for it cannot be used."""
         if camera in sample.frame_problems:
