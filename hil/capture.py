@@ -5,7 +5,9 @@
 records from the digital twin, from the wire-level emulators and from real hardware. Per sample, at ``period_s`` intervals of the
 devices' clock:
 
-1. (plan) move the turntable to the step's angle and wait for it to settle;
+1. (plan) move the turntable to the step's angle and wait for it to settle
+   (:func:`move_turntable`, the field runner's move too: a failed move is recorded, the
+   turntable reconnected, and the next sample tries the move again);
 2. trigger every camera (their exposures start together), read the inclinometer, the met
    sensor and the turntable encoder, then collect the frames;
 3. write the frames and the line with :class:`hil.session.SessionWriter` (each line is on disk
@@ -64,9 +66,31 @@ def call_device(errors: list[str], what: str, fn) -> tuple[bool, object]:
     return False, None
 
 
-def _try(errors: list[str], what: str, fn):
-    """The result of a device call, or None (and a message in ``errors``) if it failed."""
-    return call_device(errors, what, fn)[1]
+def reconnect(device) -> str:
+    """Close and reopen a device; '' on success, else the error text."""
+    try:
+        device.close()
+    except Exception as exc:  # close() must not raise; a broken driver's close must not end the session
+        return f"close failed: {exc}"
+    try:
+        device.connect()
+    except (KeyboardInterrupt, SystemExit):
+        raise
+    except Exception as exc:  # any failure to reopen is reported in the line; the next sample retries
+        return str(exc) if isinstance(exc, DeviceError) else f"{type(exc).__name__}: {exc}"
+    return ""
+
+
+def move_turntable(turntable, angle_deg: float, errors: list[str], *, timeout_s: float) -> bool:
+    """Move ``turntable`` to ``angle_deg`` (deg) and wait for it (at most ``timeout_s`` s); True
+    when it got there. A failed move is appended to ``errors``, the turntable is closed and
+    reopened (:func:`reconnect`, also recorded) and False is returned: the caller keeps its idea
+    of the current angle, so its next sample tries the move again."""
+    ok, _ = call_device(errors, "turntable", lambda: turntable.move_to(angle_deg, wait=True, timeout_s=timeout_s))
+    if not ok:
+        problem = reconnect(turntable)
+        errors.append(f"{turntable.name}: reconnected" if not problem else f"{turntable.name}: reconnect failed: {problem}")
+    return ok
 
 
 def read_devices(devices, index: int, *, tilt_reads: int = 1, frame_timeout_s: float = 5.0):
@@ -174,9 +198,8 @@ def capture_session(devices, out, samples: int | None, plan: list[PlanStep] | No
         for k, angle in enumerate(angles):
             move_errors = []
             if angle is not None and angle != current:
-                _try(move_errors, "turntable", lambda a=angle: devices.turntable.move_to(a, wait=True,
-                                                                                      timeout_s=move_timeout_s))
-                current = angle
+                if move_turntable(devices.turntable, angle, move_errors, timeout_s=move_timeout_s):
+                    current = angle
                 t_next = max(t_next, clock.now())
             clock.sleep_until(t_next)
             line, frames, centre = take_sample(devices, k)

@@ -285,6 +285,28 @@ def test_controller_fault_is_device_fault(rig):
     assert b"1MD?" not in rig.ctl_emu.commands[rig.ctl_emu.commands.index(b"1PA45.0"):]  # refused at once
 
 
+def test_capture_retries_a_failed_move_on_the_next_sample(rig, tmp_path):
+    """hil capture moves with the field runner's move (hil.capture.move_turntable): a move the
+    controller refuses once is recorded, the turntable reconnected, and the next sample moves."""
+    import json
+
+    from drivers.base import DeviceSet
+    from hil.capture import capture_session
+    from hil.plan import PlanStep
+
+    rig.ctl_emu.fail_next_move(3)
+    res = capture_session(DeviceSet(cameras={}, turntable=rig.tt), tmp_path / "s", None, [PlanStep(10.0, 2)],
+                          period_s=0.0, move_timeout_s=5.0)
+    lines = [json.loads(t) for t in (tmp_path / "s" / "samples.jsonl").read_text().splitlines()]
+    assert res.samples == 2 and rig.ctl_emu.commands.count(b"1PA10.0") == 2  # refused, then tried again
+    first, second = lines
+    assert "error 103" in first["errors"][0] and first["errors"][1] == "turntable: reconnected"
+    assert abs(wrap180(first["turntable_deg"])) <= rig.tt.tolerance_deg  # it never left 0
+    assert "errors" not in second
+    assert abs(wrap180(second["turntable_deg"] - 10.0)) <= rig.tt.tolerance_deg
+    assert [ln["plan_turntable_deg"] for ln in lines] == [10.0, 10.0]
+
+
 def test_motion_never_done_times_out(rig):
     rig.ctl_emu.inject("stuck")
     err, dt = _timed(lambda: rig.tt.move_to(30.0, timeout_s=0.8))
