@@ -4,10 +4,11 @@ name, with errors that name the file and the key."""
 
 import pytest
 
-from drivers.base import Camera, DeviceTimeout, register_driver
+from drivers.base import DeviceTimeout, register_driver
 from hil.cli.common import open_devices
 from hil.device import nominal_device, save_device
 from hil.errors import DeviceFileError
+from stub_devices import StubCamera
 
 
 def test_open_devices_defaults_to_the_twin(tmp_path):
@@ -43,27 +44,11 @@ def test_open_devices_unknown_driver_names_file_and_key(tmp_path):
     assert all(str(c.port).startswith("sim://") for c in devices.cameras.values())
 
 
-class _FakeCamera(Camera):
-    """A camera that returns a dark frame (to show the registry path)."""
+class _FakeCamera(StubCamera):
+    """A driver whose camera never delivers a frame (to show the registry path)."""
 
     def __init__(self, name, config, device):
         super().__init__(name, port=config.get("port"))
-
-    resolution = (16, 16)
-    exposure_s = 0.1
-    gain = 1.0
-
-    def set_exposure(self, seconds):
-        pass
-
-    def set_gain(self, gain):
-        pass
-
-    def trigger(self):
-        pass
-
-    def read_frame(self, timeout_s=5.0):
-        raise DeviceTimeout("no frame", device=self.name, port=self.port)
 
 
 def test_open_devices_uses_registered_drivers(tmp_path):

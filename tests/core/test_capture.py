@@ -9,12 +9,13 @@ import cv2
 import numpy as np
 import pytest
 
-from drivers.base import Camera, Clock, DeviceSet, Frame, Inclinometer, TiltReading, utc_iso
+from drivers.base import Clock, DeviceSet, Frame, Inclinometer, TiltReading, utc_iso
 from hil.capture import PlanFileError, PlanStep, capture_session, expand_plan, load_plan
 from hil.errors import SessionError
 from hil.session import Session
 from mocks.twin import Faults, build_twin, capture_twin
 from mocks.world import TurntableModel
+from stub_devices import StubCamera
 
 
 def _lines(folder):
@@ -98,32 +99,6 @@ def test_failing_device_leaves_null_and_a_reason(tmp_path):
     assert len(res.errors) == 3 + 2
 
 
-class _ConstCamera(Camera):
-    """A non-twin camera: a flat frame, time stamps from a given clock."""
-
-    def __init__(self, name, clock):
-        super().__init__(name)
-        self.clock = clock
-        self._t = None
-
-    resolution = (32, 24)
-    exposure_s = 0.2
-    gain = 1.0
-
-    def set_exposure(self, seconds):
-        pass
-
-    def set_gain(self, gain):
-        pass
-
-    def trigger(self):
-        self._t = self.clock.now()
-
-    def read_frame(self, timeout_s=5.0):
-        img = np.full((24, 32), 100, np.uint16)
-        return Frame(self.name, img, self._t + timedelta(seconds=0.1), 0.2)
-
-
 class _StepClock(Clock):
     def __init__(self):
         self.t = datetime(2026, 1, 1, tzinfo=timezone.utc)
@@ -149,7 +124,9 @@ def test_capture_works_with_any_device_set(tmp_path):
     """Devices that only implement drivers.base (no twin): 3 samples, 2 s apart, no truth,
     no met sensor or turntable (null in the line)."""
     clock = _StepClock()
-    ds = DeviceSet(cameras={"a": _ConstCamera("a", clock)}, inclinometer=_ConstInclinometer(clock), clock=clock)
+    flat = np.full((24, 32), 100, np.uint16)
+    ds = DeviceSet(cameras={"a": StubCamera("a", clock=clock, resolution=(32, 24), exposure_s=0.2, image=flat)},
+                   inclinometer=_ConstInclinometer(clock), clock=clock)
     res = capture_session(ds, tmp_path / "s", 3, period_s=2.0)
     lines = _lines(tmp_path / "s")
     assert res.samples == 3 and [line["utc"] for line in lines] == [
