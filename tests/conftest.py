@@ -3,8 +3,8 @@ plugin, the calibration night shared by the field tests, and the groups that kee
 one worker of a parallel run.
 
 The tests live in tests/core, drivers, mocks, calibration, field and cli (as the packages); the
-helpers they share (skyref, reference_frames, shared_data, field_records, stub_devices, data/) stay in tests/,
-which this file puts on sys.path. Test file names are unique across the folders (pytest's
+helpers they share (skyref, reference_frames, shared_data, field_records, stub_devices, data/)
+stay in tests/, which this file puts on sys.path. Test file names are unique across the folders (pytest's
 default import mode needs that without __init__.py files)."""
 
 import inspect
