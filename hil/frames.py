@@ -145,11 +145,16 @@ def perpendicular_basis(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(v, e1)
 
 
-def rotation_angle(r1: np.ndarray, r2: np.ndarray) -> float:
-    """Angle (radians) of the rotation ``r1^T r2``, accurate at small angles."""
-    d = r1.T @ r2
-    axis = np.array([d[2, 1] - d[1, 2], d[0, 2] - d[2, 0], d[1, 0] - d[0, 1]])
-    return float(np.arctan2(0.5 * np.linalg.norm(axis), 0.5 * (np.trace(d) - 1.0)))
+def rotation_angle(r1: np.ndarray, r2: np.ndarray | None = None):
+    """Angle (radians, in [0, pi]) of the rotation ``r1^T r2``, or of ``r1`` alone; stacks
+    (..., 3, 3) give (...), one matrix a float. ``atan2`` of the skew part's norm (sin) and
+    the trace (cos): accurate for any angle, near 0 and near pi alike."""
+    r1 = np.asarray(r1, dtype=float)
+    d = r1 if r2 is None else np.swapaxes(r1, -1, -2) @ np.asarray(r2, dtype=float)
+    axis = np.stack([d[..., 2, 1] - d[..., 1, 2], d[..., 0, 2] - d[..., 2, 0], d[..., 1, 0] - d[..., 0, 1]], -1)
+    trace = d[..., 0, 0] + d[..., 1, 1] + d[..., 2, 2]
+    angle = np.arctan2(0.5 * np.linalg.norm(axis, axis=-1), 0.5 * (trace - 1.0))
+    return float(angle) if angle.ndim == 0 else angle
 
 
 def small_rotation(omega: np.ndarray) -> np.ndarray:

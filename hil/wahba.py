@@ -88,7 +88,6 @@ __all__ = [
     "quat_to_matrix",
     "matrix_to_quat",
     "rotation_error",
-    "rotation_angle",
 ]
 
 #: Two directions closer than this (radians, about 2e-4 arcsec), or closer to antiparallel, count
@@ -283,13 +282,6 @@ def rotation_error(a_est, a_true) -> np.ndarray:
     angle = 2.0 * np.arctan2(s, q[..., 3])
     scale = np.where(s > 0.0, angle / np.where(s > 0.0, s, 1.0), 2.0)
     return vec * scale[..., None]
-
-
-def rotation_angle(a1, a2=None) -> np.ndarray:
-    """Angle (radians, in [0, pi]) of the rotation ``a1^T a2``, or of ``a1`` alone."""
-    a1 = np.asarray(a1, dtype=float)
-    rel = a1 if a2 is None else np.swapaxes(a1, -1, -2) @ np.asarray(a2, dtype=float)
-    return np.linalg.norm(rotation_error(rel, np.broadcast_to(np.eye(3), rel.shape)), axis=-1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -712,7 +704,7 @@ def _quest_kernel(b: np.ndarray, r: np.ndarray, w: np.ndarray) -> np.ndarray:
     for _ in range(_QUEST_PASSES - 1):
         corr = _quest_pass(bm @ np.swapaxes(a, -1, -2))
         a = corr @ a
-        if np.all(rotation_angle(corr) < _QUEST_PASS_TOL_RAD):
+        if np.all(fr.rotation_angle(corr) < _QUEST_PASS_TOL_RAD):
             break
     return a
 

@@ -84,3 +84,23 @@ def test_small_angle_helpers():
     assert np.allclose(fr.angle_between(a, b), d, rtol=1e-6)
     w = np.array([1e-8, -2e-8, 3e-8])
     assert abs(fr.rotation_angle(np.eye(3), fr.small_rotation(w)) - np.linalg.norm(w)) < 1e-20
+
+
+def test_rotation_angle_of_stacks_near_0_and_pi():
+    """rotation_angle over a stack equals it matrix by matrix, and against the same formula in
+    long double (64-bit mantissa) on the float matrices it is within 4 eps (the rounding of the
+    product's unit-sized entries, a few ulp) for angles near 0, near pi and between."""
+    from scipy.spatial.transform import Rotation
+
+    n = 3000
+    axes = fr.unit(RNG.normal(size=(n, 3)))
+    ang = np.concatenate([10.0 ** RNG.uniform(-12, -2, n // 3), np.pi - 10.0 ** RNG.uniform(-12, -2, n // 3),
+                          RNG.uniform(0.0, np.pi, n - 2 * (n // 3))])
+    r1 = Rotation.random(n, random_state=3).as_matrix()
+    r2 = r1 @ Rotation.from_rotvec(axes * ang[:, None]).as_matrix()
+    got = fr.rotation_angle(r1, r2)
+    assert got.shape == (n,) and all(got[i] == fr.rotation_angle(r1[i], r2[i]) for i in range(0, n, 97))
+    d = np.einsum("nji,njk->nik", r1.astype(np.longdouble), r2.astype(np.longdouble))
+    skew = np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
+    ref = np.arctan2(np.sqrt((skew * skew).sum(-1)) / 2, (d[:, 0, 0] + d[:, 1, 1] + d[:, 2, 2] - 1) / 2)
+    assert float(np.max(np.abs(got - ref))) <= 4 * np.finfo(float).eps

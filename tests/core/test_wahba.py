@@ -197,7 +197,7 @@ def test_rotation_error_and_angle():
             if t == np.pi:
                 got = got * np.sign(got[k])
             np.testing.assert_allclose(got, expect, rtol=1e-15, atol=4 * EPS)
-            assert W.rotation_angle(rot(t)) == pytest.approx(t, rel=1e-15, abs=4 * EPS)
+            assert frames.rotation_angle(rot(t)) == pytest.approx(t, rel=1e-15, abs=4 * EPS)
 
 
 @pytest.mark.parametrize("name", list(SOLVERS))
