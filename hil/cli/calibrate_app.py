@@ -19,8 +19,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, out, print_json, refuse_existing, refuse_options, say,
-                            sub_app)
+from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, mock_real_option, out, print_json, refuse_existing,
+                            refuse_options, say, say_devices, sub_app, uses_twin)
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -37,11 +37,13 @@ def plan_cmd(
     tilt_reads: int = typer.Option(10, "--tilt-reads", min=1, help="Inclinometer readings averaged per frame."),
     start: float = typer.Option(0.0, "--start", help="First turntable angle (deg)."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file whose [turntable] limits the plan must respect."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Write a capture plan: positions spread over 360 deg with reversals, frames, dwell, weather limits."""
     from calibration.plan import check_plan, make_plan, plan_warnings
     from hil.device import load_device
 
+    refuse_existing([out_file], overwrite)
     try:
         plan = make_plan(positions, frames, dwell_s=dwell, period_s=period, tilt_reads=tilt_reads, start_deg=start)
         check_plan(plan, load_device(device) if device else None)
@@ -59,8 +61,8 @@ def capture_cmd(
     ctx: typer.Context,
     plan_file: Path = typer.Option(..., "--plan", help="Calibration plan (TOML, 'hil calibrate plan')."),
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
-    mock: bool = typer.Option(True, "--mock/--real", help="The digital twin (default) or the device file's connections."),
-    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head)."),
+    mock: Optional[bool] = mock_real_option(),
+    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head, on the twin)."),
     true_device: Optional[Path] = typer.Option(None, "--true-device", help="Twin only: the head as it really is (default: drawn from the budget)."),
     perturb: bool = typer.Option(False, "--perturb", help="Twin only: a true head off the nominal by the sizes the calibration is specified for (0.5 %, 20 px, arcmin, 10-30\")."),
     seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin."),
@@ -78,27 +80,32 @@ def capture_cmd(
     from hil.device import load_device, nominal_device
     from hil.cli.common import open_devices
 
-    if mock:
+    try:
+        twin_run = uses_twin(mock, device)
+    except HilError as exc:
+        _fail(exc)
+    if twin_run:
         refuse_options(ctx, ("site", "dov", "reference"), "to the digital twin: its pillar has its own surveyed site, "
                                                          "deflection data and reference azimuth")
     else:
-        refuse_options(ctx, ("true_device", "perturb", "seed"), "to real devices (--real): they set the twin's head")
+        refuse_options(ctx, ("true_device", "perturb", "seed"), f"to real devices (the [connections] of {device}): "
+                                                                "they set the twin's head")
     try:
         plan = load_plan(plan_file)
         for w in plan_warnings(plan):
             say(w)
         nominal = load_device(device) if device else nominal_device()
-        if mock:
+        say_devices(twin_run, device, mock, seed if twin_run else None)
+        if twin_run:
             truth = load_device(true_device) if true_device else (
                 offset_device(nominal, np.random.default_rng(seed)) if perturb else None)
             twin = calibration_twin(nominal, truth, seed=seed)
             devices = twin.devices()
             kwargs = dict(device=twin.nominal, site=twin.site_info(), reference=twin.reference_info(), truth_source=twin)
         else:
-            if device is None:
-                raise HilError("--real needs --device with a [connections] table")
             if site is None:
-                raise HilError("--real needs --site LAT LON HEIGHT: the calibration models the sky at the surveyed site")
+                raise HilError(f"real devices (the [connections] of {device}) need --site LAT LON HEIGHT: the calibration "
+                               "models the sky at the surveyed site (--mock calibrates the twin)")
             devices, _ = open_devices(device, mock=False)
             site_obj = {"lat_deg": site[0], "lon_deg": site[1], "height_m": site[2]}
             if dov is not None:

@@ -1,6 +1,7 @@
 """``hil capture`` and ``hil demo``: record a session folder; the shortest end-to-end path on the twin.
 
-``hil capture`` records from the digital twin (default) or the device file's connections.
+``hil capture`` records from the digital twin or the device file's connections (``--mock/--real``,
+docs/cli.md).
 ``hil demo`` records a session from the twin (the paper's field site, Changchun, with the paper's
 Table 1 errors, including a fixed inclinometer bias), solves every sample as ``hil solve`` does
 and scores the fixes against the twin's truth. Both are registered on the ``hil`` app by
@@ -14,7 +15,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import OVERWRITE_HELP, SEED_DEFAULT, console, out, refuse_existing, refuse_options
+from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, mock_real_option, out, refuse_existing, refuse_options,
+                            say_devices, uses_twin)
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
 
@@ -66,14 +68,14 @@ def capture(
     ctx: typer.Context,
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
     samples: int = typer.Option(10, "--samples", min=1, help="Number of samples."),
-    mock: bool = typer.Option(True, "--mock/--real", help="Use the digital twin (default) or the device file's connections."),
-    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head)."),
+    mock: Optional[bool] = mock_real_option(),
+    device: Optional[Path] = typer.Option(None, "--device", help="Device file (default: the paper's head, on the twin)."),
     budget: Optional[Path] = typer.Option(None, "--budget", help="Error budget TOML (default: the paper's Table 1)."),
     plan: Optional[Path] = typer.Option(None, "--plan", help="Turntable plan TOML."),
     seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Twin only: seed of the world."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
-    """Record a session folder from the devices (the twin by default, which also records its truth)."""
+    """Record a session folder from the devices (the twin also records its truth)."""
     from rich.progress import Progress
 
     from hil.capture import capture_session, load_plan
@@ -82,14 +84,19 @@ def capture(
 
     from field.runner import clear_session_files
 
-    if not mock:
-        refuse_options(ctx, ("seed", "budget"), "to a real head (--real): they set the twin's world")
+    try:
+        twin_run = uses_twin(mock, device)
+    except HilError as exc:
+        _fail(exc)
+    if not twin_run:
+        refuse_options(ctx, ("seed", "budget"), f"to a real head (the [connections] of {device}): they set the twin's world")
     refuse_existing([out_dir / "samples.jsonl", out_dir / "session.json"], overwrite)
+    say_devices(twin_run, device, mock, seed if twin_run else None)
     try:
         steps = load_plan(plan) if plan else None
         if overwrite and out_dir.exists():
             clear_session_files(out_dir, keep=[device])  # nothing of the old session stays beside the new one
-        if mock:
+        if twin_run:
             twin = build_twin(device, budget, seed=seed)
             devices, kwargs = twin.devices(), dict(truth_source=twin, device=twin.nominal,
                                                    site=twin.site_info(), reference=twin.reference_info())

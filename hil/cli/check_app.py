@@ -1,15 +1,17 @@
 """``hil check``: is the head fit for a night in the field? One command, with numbers.
 
-    hil check --device head.toml [--mock | --mock-cameras] [--only PHASES] [--record OUT.json] [--fault NAME[=VALUE]]
+    hil check --device head.toml [--mock | --real | --mock-cameras] [--only PHASES] [--record OUT.json] [--fault NAME[=VALUE]]
 
 Runs the plan of :mod:`hil.check.phases` (connect, inclinometer, met, turntable, camera, sync,
-fix) on the device file's connections, or on the digital twin with ``--mock`` (the twin is also
-used when the device file has no ``[connections]``, or without a device file: the paper's head).
+fix) on the device file's connections (``--real``), or on the digital twin (``--mock``); with
+neither, on the twin when there is no device file (the paper's head) or it has no
+``[connections]``, else on the connections (:func:`hil.cli.common.uses_twin`).
 ``--mock-cameras`` takes the cameras from the twin and the other devices from the connections
 (the sensors on the bench, or the emulators of ``python -m mocks.bench``, before the cameras).
 A live view on stderr follows the phases; the full table of measurements and the verdict go to
 stdout. ``--record OUT.json`` writes the JSON test record (hil/check/schema.json) and a Rerun
-recording ``OUT.rrd`` beside it (or at ``--rrd PATH``).
+recording ``OUT.rrd`` beside it (or at ``--rrd PATH``); an existing record or recording is
+refused (exit 2, before any device is opened) unless ``--overwrite`` is given.
 
 Exit codes: 0 pass; 0 marginal (every measurement within its limits but some close to them: a
 warning names them); 1 fail (a measurement outside its limits, a phase that ended in error, or
@@ -38,7 +40,8 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from hil.cli.common import SEED_DEFAULT, fail, say
+from hil.cli.common import (SEED_DEFAULT, fail, mock_cameras_mode, mock_real_option, refuse_existing, say, say_devices,
+                            uses_twin)
 from hil.errors import HilError
 
 __all__ = ["check", "FAULTS", "parse_faults", "ConsoleView"]
@@ -202,7 +205,7 @@ def _verdict(result, out: Console, err: Console) -> None:
 
 def check(
     device: Optional[Path] = typer.Option(None, "--device", help="Device file (default: the paper's head, on the twin)."),
-    mock: bool = typer.Option(False, "--mock", help="Use the digital twin even if the device file names connections."),
+    mock: Optional[bool] = mock_real_option(),
     only: Optional[str] = typer.Option(None, "--only", help="Comma-separated phases to run: connect, inclinometer, "
                                                              "met, turntable, camera, sync, fix (default: all)."),
     record: Optional[Path] = typer.Option(None, "--record", help="Write the JSON test record here (and a Rerun .rrd beside it)."),
@@ -223,6 +226,8 @@ def check(
     json_out: bool = typer.Option(False, "--json", help="Print the JSON record to stdout instead of the table."),
     mock_cameras: bool = typer.Option(False, "--mock-cameras", help="Cameras from the digital twin, the other devices "
                                                                      "from the device file's connections."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing --record file and its Rerun "
+                                                               "recording (without it they are refused)."),
 ):
     """Check the head's hardware: measurements with limits from the device file and the error budget."""
     from hil.check.limits import load_limits
@@ -233,6 +238,10 @@ def check(
 
     err = Console(stderr=True, soft_wrap=True)
     out = Console(highlight=False, width=None if sys.stdout.isatty() else 132)
+    rrd_file = rrd if rrd is not None else (None if record is None else Path(record).with_suffix(".rrd"))
+    if not list_limits:  # before any device is opened: a typo must not replace an earlier record
+        refuse_existing([record] if record is not None else [], overwrite, "--record")
+        refuse_existing([rrd_file] if rrd_file is not None else [], overwrite, "--record" if rrd is None else "--rrd")
     try:
         options = CheckOptions(inclinometer_s=inclinometer_s, inclinometer_period_s=inclinometer_period_s,
                                met_s=met_s, met_period_s=met_period_s, dark_exposure_s=dark_exposure_s,
@@ -242,17 +251,19 @@ def check(
         dev = load_device(device) if device is not None else None
         names = dev.camera_names if dev is not None else ["cam0", "cam1", "cam2"]
         faults = parse_faults(list(fault), names) if fault else None
-        if faults is not None and not mock and dev is not None and dev.tables.get("connections"):
+        twin_run = uses_twin(mock_cameras_mode(mock, mock_cameras), dev, "--mock-cameras" if mock_cameras else "--real")
+        if faults is not None and not twin_run:
             raise ValueError("--fault applies to the digital twin only (add --mock)")
         twin_kw = {"faults": faults} if faults is not None else {}
         if budget is not None:
             twin_kw["budget"] = budget
-        if mock_cameras and not mock and dev is not None and dev.tables.get("connections"):
+        say_devices(twin_run, dev, mock, seed if twin_run or mock_cameras else None, mock_cameras=mock_cameras)
+        if mock_cameras:
             from hil.cli.devices_app import hybrid_devices
 
             devices, twin = hybrid_devices(dev, seed), None
         else:
-            devices, twin = open_devices(dev, mock, seed=seed, **twin_kw)
+            devices, twin = open_devices(dev, twin_run, seed=seed, **twin_kw)
         dev = twin.nominal if twin is not None else dev
         limits = load_limits(dev, budget, limits_file)
     except (HilError, ValueError) as exc:
@@ -274,8 +285,8 @@ def check(
     try:
         if record is not None:
             write_record(rec, record)
-        if record is not None or rrd is not None:
-            write_rerun(result, rrd if rrd is not None else Path(record).with_suffix(".rrd"))
+        if rrd_file is not None:
+            write_rerun(result, rrd_file)
     except OSError as exc:
         fail(f"cannot write the record: {exc}", stream=err)
     if json_out:

@@ -11,7 +11,7 @@ import typer
 from rich.console import Console
 from rich.markup import escape
 
-from hil.errors import EXIT_BAD_INPUT, EXIT_STOPPED, WriteError
+from hil.errors import EXIT_BAD_INPUT, EXIT_STOPPED, HilError, WriteError
 
 #: The default of every ``--seed`` (the twin's world, the Monte Carlo draws, the hardware tests'
 #: twin): one default, so that a command run without it agrees with the others.
@@ -53,14 +53,15 @@ def fail(exc: Exception, code: int | None = None, stream: Console | None = None)
     raise typer.Exit(code)
 
 
-def refuse_existing(paths, overwrite: bool) -> None:
+def refuse_existing(paths, overwrite: bool, option: str = "--out") -> None:
     """Exit 2 (:func:`fail`) before any work when one of ``paths`` exists and ``overwrite`` is
-    not set: a typo in ``--out`` must not replace an earlier result."""
+    not set: a typo in ``--out`` (or the ``option`` that names the file) must not replace an
+    earlier result."""
     if overwrite:
         return
     found = [str(p) for p in paths if p.exists()]
     if found:
-        fail(f"{found[0]} exists; pass --overwrite to replace it (or choose another --out)")
+        fail(f"{found[0]} exists; pass --overwrite to replace it (or choose another {option})")
 
 
 def given_options(ctx: typer.Context, names) -> list[str]:
@@ -88,13 +89,71 @@ def say(text, label: str = "warning", style: str = "yellow", stream: Console | N
     (stream or console).print(f"[{style}]{label}:[/] {escape(str(text))}", highlight=False)
 
 
-def open_devices(device_file=None, mock: bool = False, seed: int = SEED_DEFAULT, **twin_options):
-    """``(DeviceSet, Twin or None)`` for a command: the twin (build_twin options) when ``mock`` or
-    when the device file (path or Device) has no ``[connections]``, else its connections."""
+#: The help text of ``--mock/--real`` on every command that opens devices (:func:`uses_twin`).
+MOCK_REAL_HELP = ("--mock: the digital twin; --real: the device file's [connections]. Neither: the twin when "
+                  "there is no device file or it has no [connections], else the real devices.")
+
+
+def mock_real_option():
+    """The ``--mock/--real`` option (None when neither is given) of every command that opens devices."""
+    return typer.Option(None, "--mock/--real", help=MOCK_REAL_HELP, show_default=False)
+
+
+def _as_device(device_file):
+    """A Device from a path, a Device as it is, None for None (HilError naming a bad file)."""
     from hil.device import Device, load_device
 
-    device = None if device_file is None else (device_file if isinstance(device_file, Device) else load_device(device_file))
-    if mock or device is None or not device.tables.get("connections"):
+    return None if device_file is None else (device_file if isinstance(device_file, Device) else load_device(device_file))
+
+
+def uses_twin(mock: bool | None, device_file=None, option: str = "--real") -> bool:
+    """Whether a command runs on the digital twin, by the one rule of ``--mock/--real``
+    (docs/cli.md): ``mock`` True (``--mock``) the twin; False (``--real``) the device file's
+    ``[connections]``, a HilError naming the file (and ``option``) when it has none or there is
+    no device file; None (neither) the twin only when there is no device file or it has no
+    ``[connections]``. ``device_file``: a path, a Device or None."""
+    device = _as_device(device_file)
+    connections = device is not None and bool(device.tables.get("connections"))
+    if mock is False and not connections:
+        if device is None:
+            raise HilError(f"{option} needs --device FILE with a [connections] table (the real devices' ports)")
+        raise HilError(f"{option}: {device.source or 'the device file'} has no [connections] table, so there is no "
+                       f"real device to open (without {option} the digital twin is used)")
+    return not connections if mock is None else bool(mock)
+
+
+def mock_cameras_mode(mock: bool | None, mock_cameras: bool) -> bool | None:
+    """``--mock/--real`` as ``--mock-cameras`` reads it: the cameras come from the twin and every
+    other device from the device file's ``[connections]``, so it is ``--real`` for those; with
+    ``--mock`` it is a usage error (HilError)."""
+    if not mock_cameras:
+        return mock
+    if mock:
+        raise HilError("--mock-cameras takes the other devices from the device file's [connections]: "
+                       "not with --mock (the whole twin)")
+    return False
+
+
+def say_devices(twin: bool, device_file=None, mock: bool | None = None, seed: int | None = None,
+                mock_cameras: bool = False) -> None:
+    """The one stderr line that says which devices a command runs on, and why (:func:`uses_twin`)."""
+    device = _as_device(device_file)
+    name = (device.source if device is not None else "") or "the device file"
+    if mock_cameras:
+        line = f"devices: the digital twin's cameras (seed {seed}), the other devices from the [connections] of {name}"
+    elif not twin:
+        line = f"devices: the [connections] of {name}" + (" (--real)" if mock is False else "")
+    else:
+        why = "--mock" if mock else ("no --device: the paper's head" if device is None else f"{name} has no [connections]")
+        line = "devices: the digital twin" + (f", seed {seed}" if seed is not None else "") + f" ({why})"
+    console.print(escape(line), highlight=False)
+
+
+def open_devices(device_file=None, mock: bool | None = None, seed: int = SEED_DEFAULT, **twin_options):
+    """``(DeviceSet, Twin or None)`` for a command: the twin (build_twin options) or the device
+    file's (path or Device) connections, chosen by :func:`uses_twin` from ``mock``."""
+    device = _as_device(device_file)
+    if uses_twin(mock, device):
         from mocks.twin import build_twin
 
         twin = build_twin(device, seed=seed, **twin_options)

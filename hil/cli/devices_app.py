@@ -1,8 +1,8 @@
 """``hil devices``: what the device file's ``[connections]`` configures, one reading, a stream.
 
 * ``hil devices list``: every connection with its driver and port, and whether the device is
-  found (its port opens) and answers (one reading succeeds); with ``--mock`` (or a device file
-  without ``[connections]``) the digital twin's devices.
+  found (its port opens) and answers (one reading succeeds); with ``--mock`` (or, without
+  ``--real``, a device file without ``[connections]``) the digital twin's devices.
 * ``hil devices read NAME``: one reading of device NAME (a connection name; with ``--mock`` also a
   twin device name: a camera name, ``inclinometer``, ``met``, ``turntable``).
 * ``hil devices watch NAME [--count N] [--interval S]``: a reading every S seconds (on the
@@ -35,7 +35,8 @@ from drivers.base import (Camera, DeviceError, DeviceSet, Inclinometer, Instrume
                           SystemClock, Turntable)
 from hil.cli.common import fail as _fail
 from hil.cli.common import out as _out
-from hil.cli.common import SEED_DEFAULT, print_json, register_drivers, sub_app
+from hil.cli.common import (SEED_DEFAULT, mock_cameras_mode, mock_real_option, print_json, register_drivers, say_devices,
+                            sub_app, uses_twin)
 from hil.errors import HilError
 from hil.timescale import utc_iso
 
@@ -50,8 +51,8 @@ DRIVER_MODULES = ("drivers.inclinometer_ascii", "drivers.inclinometer_rion", "dr
 _KINDS = ((Camera, "camera"), (Inclinometer, "inclinometer"), (MetSensor, "met"), (Turntable, "turntable"))
 
 DEVICE_OPT = typer.Option(None, "--device", "-d", help="Device file (TOML) with a [connections] table.")
-MOCK_OPT = typer.Option(False, "--mock", help="Use the digital twin's devices instead of real ones.")
-SEED_OPT = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin (with --mock).")
+MOCK_OPT = mock_real_option()
+SEED_OPT = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin.")
 JSON_OPT = typer.Option(False, "--json", help="One JSON object per line.")
 TIMEOUT_OPT = typer.Option(2.0, "--timeout", help="Timeout of one reading (s).")
 MOCK_CAMERAS_OPT = typer.Option(False, "--mock-cameras", help="Cameras from the digital twin, the other devices "
@@ -159,18 +160,26 @@ def hybrid_devices(device, seed: int = 0) -> DeviceSet:
                      turntable=single.get("turntable"), clock=SystemClock())
 
 
-def _resolve(name: str, device_file, mock: bool, seed: int, mock_cameras: bool = False):
+def _uses_twin(device, mock: Optional[bool], seed: int, mock_cameras: bool) -> bool:
+    """:func:`hil.cli.common.uses_twin` for a ``hil devices`` command, said on stderr."""
+    twin = uses_twin(mock_cameras_mode(mock, mock_cameras), device, "--mock-cameras" if mock_cameras else "--real")
+    say_devices(twin, device, mock, seed if twin or mock_cameras else None, mock_cameras=mock_cameras)
+    return twin
+
+
+def _resolve(name: str, device_file, mock: Optional[bool], seed: int, mock_cameras: bool = False):
     """(instrument, clock) for NAME: a real connection, or the twin's device (by name, or by the
     kind of the connection NAME)."""
     from drivers.connections import open_connection
 
     _register_drivers()
     device, connections = _load(device_file)
-    if mock_cameras and not mock and _is_camera_table(connections.get(name)):
+    twin = _uses_twin(device, mock, seed, mock_cameras)
+    if mock_cameras and _is_camera_table(connections.get(name)):
         twins, clock = _twin_devices(device, seed)
         if name in twins:
             return twins[name], clock
-    if mock or not connections:
+    if twin:
         twins, clock = _twin_devices(device, seed)
         if name in twins:
             return twins[name], clock
@@ -198,7 +207,7 @@ def _connected(inst: Instrument):
         inst.close()
 
 
-def _resolve_or_exit(name: str, device_file, mock: bool, seed: int, mock_cameras: bool):
+def _resolve_or_exit(name: str, device_file, mock: Optional[bool], seed: int, mock_cameras: bool):
     """:func:`_resolve` for a command: a bad device file, connection or name ends it (exit 2)."""
     try:
         return _resolve(name, device_file, mock, seed, mock_cameras)
@@ -208,7 +217,7 @@ def _resolve_or_exit(name: str, device_file, mock: bool, seed: int, mock_cameras
 
 # ------------------------------------------------------------------------------ commands
 @devices_app.command("list")
-def list_devices(device_file: Optional[Path] = DEVICE_OPT, mock: bool = MOCK_OPT, seed: int = SEED_OPT,
+def list_devices(device_file: Optional[Path] = DEVICE_OPT, mock: Optional[bool] = MOCK_OPT, seed: int = SEED_OPT,
                  json_out: bool = JSON_OPT, timeout_s: float = TIMEOUT_OPT, mock_cameras: bool = MOCK_CAMERAS_OPT):
     """Every configured device: driver, port, found (port opens), answers (one reading works)."""
     from drivers.connections import open_connection
@@ -217,7 +226,7 @@ def list_devices(device_file: Optional[Path] = DEVICE_OPT, mock: bool = MOCK_OPT
         _register_drivers()
         device, connections = _load(device_file)
         rows = []
-        if mock or not connections:
+        if _uses_twin(device, mock, seed, mock_cameras):
             twins, _ = _twin_devices(device, seed)
             for inst in twins.values():
                 rows.append(_probe(inst, "twin", inst.port, timeout_s))
@@ -263,7 +272,7 @@ def _probe(inst: Instrument, driver, port, timeout_s: float) -> dict:
 
 @devices_app.command("read")
 def read_device(name: str = typer.Argument(..., help="Connection (or twin device) name."),
-                device_file: Optional[Path] = DEVICE_OPT, mock: bool = MOCK_OPT, seed: int = SEED_OPT,
+                device_file: Optional[Path] = DEVICE_OPT, mock: Optional[bool] = MOCK_OPT, seed: int = SEED_OPT,
                 json_out: bool = JSON_OPT, timeout_s: float = TIMEOUT_OPT, mock_cameras: bool = MOCK_CAMERAS_OPT):
     """One reading of device NAME."""
     inst, _ = _resolve_or_exit(name, device_file, mock, seed, mock_cameras)
@@ -275,7 +284,7 @@ def read_device(name: str = typer.Argument(..., help="Connection (or twin device
 def watch_device(name: str = typer.Argument(..., help="Connection (or twin device) name."),
                  count: int = typer.Option(0, "--count", "-n", min=0, help="Readings to take (0: until Ctrl-C)."),
                  interval_s: float = typer.Option(1.0, "--interval", min=0.0, help="Seconds between readings."),
-                 device_file: Optional[Path] = DEVICE_OPT, mock: bool = MOCK_OPT, seed: int = SEED_OPT,
+                 device_file: Optional[Path] = DEVICE_OPT, mock: Optional[bool] = MOCK_OPT, seed: int = SEED_OPT,
                  json_out: bool = JSON_OPT, timeout_s: float = TIMEOUT_OPT, mock_cameras: bool = MOCK_CAMERAS_OPT):
     """Stream readings of device NAME; a failed reading is reported and the watch goes on, a device
     that dropped off is reconnected."""
@@ -326,7 +335,9 @@ def setup_device(name: str = typer.Argument(..., help="Connection name."),
     try:
         if device_file is None:
             raise HilError("give the device file (--device) whose connection NAME to set up")
-        inst, _ = _resolve(name, device_file, False, 0)
+        if not _load(device_file)[1]:
+            raise HilError(f"{device_file} has no [connections] table: no real device to set up")
+        inst, _ = _resolve(name, device_file, False, SEED_DEFAULT)
         setup = getattr(inst, "setup_device", None)
         if not callable(setup):
             raise HilError(f"device '{name}' ({type(inst).__name__}) has no set-up step: it works as shipped")

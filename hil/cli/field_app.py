@@ -26,8 +26,8 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import (OVERWRITE_HELP, SCHEDULER, SEED_DEFAULT, WORKERS, console, given_options, out, print_json,
-                            refuse_existing, refuse_options, say, sub_app)
+from hil.cli.common import (OVERWRITE_HELP, SCHEDULER, SEED_DEFAULT, WORKERS, console, given_options, mock_real_option,
+                            out, print_json, refuse_existing, refuse_options, say, say_devices, sub_app, uses_twin)
 from hil.cli.common import fail as _fail
 from hil.errors import (EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_STOPPED, EXIT_TERMINATED, HilError,
                         WriteError)
@@ -114,9 +114,10 @@ _SESSION_OPTIONS = ("out_dir", "calibration", "samples", "rate", "plan", "clock"
                     "frames", "full_every", "overwrite")
 
 
-def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool, view):
+def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: Optional[bool], view):
     """``--resume FOLDER``: the twin's session made again from session.json, or a real head's
-    with the connections of ``--device`` (default: the session's own device file)."""
+    with the connections of ``--device`` (default: the session's own device file). The session
+    decides which: ``--real`` on a twin's session and ``--mock`` on a real head's are refused."""
     from field.runner import resume_twin_session, run_session
     from hil.errors import SessionError
     from hil.session import Session
@@ -131,7 +132,12 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool
         raise SessionError("not a field run's session (session.json has no 'field' plan): cannot resume",
                            file=folder / "session.json", field="field")
     is_twin = isinstance(settings.get("twin"), dict)
-    if is_twin and (device is None or mock):
+    if mock is not None and bool(mock) != is_twin:
+        raise ValueError(f"{folder} is {'the digital twin' if is_twin else 'a real head'}'s session: it resumes on "
+                         f"{'the twin' if is_twin else 'its devices'}; drop {'--real' if is_twin else '--mock'}")
+    if is_twin and device is not None:
+        raise ValueError(f"{folder} is the digital twin's session: it resumes with its own device file; drop --device")
+    if is_twin:
         console.print(f"resuming the twin session {folder} (its seed, bias and faults; the fast clock)", highlight=False,
                       markup=False)
         return resume_twin_session(folder, view=view)
@@ -157,7 +163,7 @@ def run(
         None, "--resume", help="Continue the interrupted session in this folder with its own plan and settings, "
                                "appending (the twin's is made again; a real head needs --device with its connections)."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file (default: the paper's nominal head)."),
-    mock: bool = typer.Option(False, "--mock", help="Use the digital twin even if the device file has [connections]."),
+    mock: Optional[bool] = mock_real_option(),
     calibration: Optional[Path] = typer.Option(
         None, "--calibration", help="Solve with this calibrated device file ('hil field calibrate', 'hil calibrate solve'); "
                                     "the head (its connections, or the twin's world) stays that of --device."),
@@ -248,8 +254,9 @@ def _new_run(ctx, out_dir: Path, config, device, mock, calibration, clock, seed,
 
     config.check()
     dev = load_or_none(device)
-    connections = {} if dev is None else dev.tables.get("connections", {})
-    if mock or not connections:
+    twin_run = uses_twin(mock, dev)
+    say_devices(twin_run, dev, mock, seed if twin_run else None)
+    if twin_run:
         refuse_options(ctx, REAL_ONLY, "to the digital twin: its world has its own surveyed site, deflection data "
                                        "and reference azimuth (recorded in session.json); they are for a real head")
         if clock not in ("fast", "realtime"):

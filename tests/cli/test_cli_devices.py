@@ -124,6 +124,7 @@ def test_read_once(rig):
     assert res.exit_code == 0, res.output
     (r,) = _lines(res)
     assert r["device"] == "incl" and r["kind"] == "inclinometer" and r["tilt_deg"] == [0.43, -0.084]
+    assert res.stderr == f"devices: the [connections] of {rig['device']}\n"  # neither --mock nor --real: the file's
     res = CliRunner().invoke(devices_app, ["read", "table", "--device", rig["device"]])
     assert res.exit_code == 0 and "angle=" in res.stdout
 
@@ -165,6 +166,7 @@ def test_mock_devices(rig):
     res = CliRunner().invoke(devices_app, ["read", "incl", "--device", rig["device"], "--mock", "--json", "--seed", "4"])
     assert res.exit_code == 0, res.output
     (r,) = _lines(res)
+    assert res.stderr == "devices: the digital twin, seed 4 (--mock)\n"
     expected = build_twin(seed=4).devices().inclinometer.read().tilt_deg
     assert r["device"] == "inclinometer" and r["tilt_deg"] == [expected[0], expected[1]]  # same draws, bit for bit
     res = CliRunner().invoke(devices_app, ["watch", "met", "--mock", "--count", "2", "--interval", "60", "--json"])

@@ -125,5 +125,5 @@ def test_a_twin_calibration_capture_refuses_the_real_devices_survey(tmp_path):
                                  "--reference-azimuth", "64.4"])
     assert r.exit_code == 2 and "--reference-azimuth does not apply to the digital twin" in r.output, r.output
     r = CliRunner().invoke(app, ["calibrate", "capture", "--plan", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"),
-                                 "--real", "--perturb"])
+                                 "--real", "--device", str(REAL_HEAD), "--perturb"])
     assert r.exit_code == 2 and "--perturb does not apply to real devices" in r.output, r.output
