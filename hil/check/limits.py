@@ -44,6 +44,21 @@ Budget-derived defaults (paper Table 1; numbers for the paper's budget and nomin
   sigma sqrt(6 / n): 0.14 sigma for 300 readings, 0.32 sigma for 60, so noise alone reaches the
   marginal limit with probability < 1e-10 and 0.2 %. The limit is per check, not per hour:
   a longer ``--inclinometer-s`` / ``--met-s`` lets more real drift in.
+* the shortest run, :data:`MIN_READINGS` = 30 readings of a sensor (the inclinometer's, the met
+  sensor's), follows from the drift limit's false-alarm rate. On a healthy sensor (white normal
+  noise of sigma, no drift) the drift of thirds is the difference of two means of k = n // 3
+  readings, normal with standard deviation sigma sqrt(2 / k), so it exceeds the fail limit
+  L sigma (L = 2) with probability alpha(n) = 2 Q(L sqrt(k / 2)), Q the normal tail
+  (:func:`drift_false_alarm`): 1.4 % for 10 readings, 5.3e-4 for 20, 7.7e-6 for 30. Asking
+  alpha <= :data:`DRIFT_FALSE_ALARM` = 1e-5 for each drift measurement (a check has five: two
+  tilt axes, three met quantities, so a healthy head fails a check through them less than once
+  in 20 000) gives k >= 2 z^2 / L^2 with z = Q^-1(alpha / 2) = 4.42: k >= 9.76, k = 10, n = 30
+  (:func:`min_readings`). A shorter run is refused with that reason; a run that lost readings to
+  device errors below the minimum reports its statistics as missing. The noise limit is the
+  larger false alarm at short runs: at 30 readings a healthy sensor's noise estimate exceeds
+  1.5 sigma in 0.24 % of runs for normal noise and 1.0 % for the budget's t (9 dof), at 60 in
+  3e-5 and 1e-3 (measured, 200 000 draws each); the default runs (300 inclinometer readings,
+  60 met readings of normal noise) keep it below 1e-4.
 * met noise and drift: the same factors on the budget's ``met.temperature`` (0.2 C),
   ``met.pressure`` (0.3 hPa), ``met.humidity`` (2 %).
 * camera timestamps: a time difference dt between two cameras moves one camera's stars by up to
@@ -67,6 +82,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from statistics import NormalDist
 from typing import Callable
 
 from hil.budget import Budget, load_budget
@@ -75,7 +91,8 @@ from hil.errors import DeviceFileError, InputError
 from hil.tomlcheck import read_toml
 
 __all__ = ["LimitSpec", "SPECS", "CheckLimits", "LimitsFileError", "load_limits", "load_limits_file",
-           "EARTH_RATE_ARCSEC_S", "NOISE_MARGINAL", "NOISE_FAIL"]
+           "EARTH_RATE_ARCSEC_S", "NOISE_MARGINAL", "NOISE_FAIL", "DRIFT_FAIL", "DRIFT_FALSE_ALARM", "MIN_READINGS",
+           "drift_false_alarm", "min_readings"]
 
 #: Earth's sidereal rotation rate (arcsec of angle per second of time): 360 deg / 86164.0905 s.
 EARTH_RATE_ARCSEC_S = 360.0 * 3600.0 / 86164.0905
@@ -83,6 +100,26 @@ EARTH_RATE_ARCSEC_S = 360.0 * 3600.0 / 86164.0905
 NOISE_MARGINAL, NOISE_FAIL = 1.3, 1.5
 #: Drift limits as multiples of the budget's sigma (module docstring).
 DRIFT_MARGINAL, DRIFT_FAIL = 1.0, 2.0
+#: Largest false-alarm rate of one drift measurement on a healthy sensor (module docstring).
+DRIFT_FALSE_ALARM = 1e-5
+
+
+def drift_false_alarm(n: int, limit: float = DRIFT_FAIL) -> float:
+    """Probability that the drift of thirds of ``n`` readings of white normal noise (sigma, no
+    drift) exceeds ``limit`` sigma: 2 Q(limit sqrt(k / 2)), k = n // 3 (module docstring)."""
+    k = n // 3
+    return math.erfc(limit * math.sqrt(k / 2.0) / math.sqrt(2.0)) if k else 1.0
+
+
+def min_readings(alpha: float = DRIFT_FALSE_ALARM, limit: float = DRIFT_FAIL) -> int:
+    """The fewest readings n = 3 k whose :func:`drift_false_alarm` is at most ``alpha``:
+    k = ceil(2 z^2 / limit^2), z = Q^-1(alpha / 2) (module docstring)."""
+    z = NormalDist().inv_cdf(1.0 - alpha / 2.0)
+    return 3 * math.ceil(2.0 * z * z / (limit * limit))
+
+
+#: The shortest run of a sensor the check accepts: 30 readings (module docstring).
+MIN_READINGS = min_readings()
 #: Camera sync limits as fractions of the per-star centroid error (module docstring).
 SYNC_MARGINAL, SYNC_FAIL = 0.1, 0.2
 #: Fix residual limits as multiples of the budget's per-star error (module docstring).

@@ -54,7 +54,7 @@ import numpy as np
 
 from hil.budget import Budget, load_budget
 from hil.check.framework import Limit, Phase, PhaseContext, RunResult, TestPlan
-from hil.check.limits import load_limits
+from hil.check.limits import DRIFT_FALSE_ALARM, MIN_READINGS, load_limits
 from hil.errors import DeviceError
 
 __all__ = ["CheckOptions", "PHASE_NAMES", "default_plan", "run_check", "noise_from_differences",
@@ -106,9 +106,11 @@ class CheckOptions:
             raise ValueError(f"check option turntable_targets_deg must be finite angles (deg), got {t!r}")
         for rate, dur, what in ((self.inclinometer_period_s, self.inclinometer_s, "inclinometer"),
                                 (self.met_period_s, self.met_s, "met")):
-            if dur / rate < 10:
-                raise ValueError(f"check options: {what}_s / {what}_period_s must give >= 10 readings, "
-                                 f"got {dur:g} s / {rate:g} s")
+            if round(dur / rate) < MIN_READINGS:
+                raise ValueError(f"check options: {what}_s / {what}_period_s must give >= {MIN_READINGS} readings, "
+                                 f"got {dur:g} s / {rate:g} s = {round(dur / rate)}: fewer would let a healthy "
+                                 f"sensor fail the drift limit more often than {DRIFT_FALSE_ALARM:g} "
+                                 f"(hil/check/limits.py)")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -327,17 +329,17 @@ def phase_inclinometer(ctx: PhaseContext) -> None:
                     note=f"{float(step):g} deg = {q:g} arcsec per step, {word} the {budget:g} arcsec per-reading "
                          f"noise budget")
     # else: a sensor without a known output step (the twin's is continuous) has nothing to judge
-    short = "" if len(readings) >= 10 else f"only {len(readings)} readings"
+    short = "" if len(readings) >= MIN_READINGS else f"only {len(readings)} readings"
     noise, drift = noise_from_differences(x), drift_of_thirds(x)
     for axis, label in enumerate(("rho", "tau")):
-        ok = len(readings) >= 10
+        ok = len(readings) >= MIN_READINGS
         ctx.measure(f"noise_{label}_arcsec", float(noise[axis]) if ok else None, "arcsec",
                     "inclinometer.noise_arcsec", axis=axis, note=short,
                     description=f"{label}: std of first differences / sqrt(2)")
         ctx.measure(f"drift_{label}_arcsec", float(drift[axis]) if ok else None, "arcsec",
                     "inclinometer.drift_arcsec", axis=axis, note=short,
                     description=f"{label}: |mean of last third - mean of first third| over {o.inclinometer_s:g} s")
-    ctx.measure("repeat_fraction", repeat_fraction(x) if len(readings) >= 10 else None, "1",
+    ctx.measure("repeat_fraction", repeat_fraction(x) if len(readings) >= MIN_READINGS else None, "1",
                 "inclinometer.repeat_fraction", note=short, description="readings equal to the one before")
     if len(readings):
         ctx.measure("mean_rho_deg", float(x[:, 0].mean() / 3600.0), "deg", description="mean reading (with bias)")
@@ -355,7 +357,7 @@ def phase_met(ctx: PhaseContext) -> None:
     n = int(round(o.met_s / o.met_period_s))
     times, readings, errors, last = _poll(lambda: met.read(o.read_timeout_s), n, o.met_period_s, ctx.devices.clock)
     x = np.array([[r.temperature_c, r.pressure_hpa, r.humidity_pct] for r in readings], dtype=float).reshape(-1, 3)
-    ok = len(readings) >= 10
+    ok = len(readings) >= MIN_READINGS
     short = "" if ok else f"only {len(readings)} readings"
     ctx.measure("readings", len(readings), "readings", description=f"over {o.met_s:g} s")
     ctx.measure("error_fraction", errors / n, "1", "met.error_fraction", note=last)

@@ -147,7 +147,7 @@ def test_bad_input_exits_2_naming_what_is_wrong(tmp_path):
     res = _run("--mock", "--limits", str(bad), "--only", "connect")
     assert res.exit_code == 2 and "field 'camera.read_noise': unknown limit" in res.stderr
     res = _run("--mock", "--inclinometer-s", "0.5")
-    assert res.exit_code == 2 and "must give >= 10 readings" in res.stderr
+    assert res.exit_code == 2 and "must give >= 30 readings" in res.stderr
 
 
 # ------------------------------------------------------------------------------ pytest plugin

@@ -219,9 +219,9 @@ def test_check_json_is_the_schema_record():
     the command's; each measurement with its unit."""
     jsonschema = pytest.importorskip("jsonschema")
     schema = json.loads((Path(__file__).parents[2] / "hil" / "check" / "schema.json").read_text())
-    # the default durations (on the twin's clock, seconds of real time): with the shortest
-    # allowed (10 readings) a healthy sensor's drift and noise estimates exceed their limits a few
-    # percent of the time (drift of thirds: sigma sqrt(6/n)), so a short run can fail a healthy twin
+    # the default durations (on the twin's clock, seconds of real time): the shortest run allowed
+    # (30 readings, hil/check/limits.py) still lets the noise estimate of a healthy sensor exceed
+    # its limit now and then, the defaults (300 and 60 readings) do not
     res = hil("check", "--mock", "--only", "connect,inclinometer,met", "--json")
     rec = one_object(res.stdout)
     jsonschema.validate(rec, schema)

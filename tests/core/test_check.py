@@ -74,6 +74,31 @@ def test_noise_drift_and_repeat_estimators():
     assert math.isnan(repeat_fraction(np.zeros((1, 2))))
 
 
+def test_drift_false_alarm_rate_of_healthy_readings():
+    """The drift of thirds of a healthy sensor's readings (white normal noise, no drift) exceeds
+    the fail limit at the rate hil.check.limits derives, 2 Q(L sqrt(k / 2)), and the shortest run
+    it allows (MIN_READINGS) keeps that rate under DRIFT_FALSE_ALARM. N draws of n readings each:
+    the count above the limit is binomial(N, p), held to 4.5 standard deviations (a correct rate
+    falls outside about once in 150 000 runs)."""
+    from hil.check.limits import DRIFT_FAIL, DRIFT_FALSE_ALARM, MIN_READINGS, drift_false_alarm, min_readings
+
+    assert MIN_READINGS == min_readings() == 30
+    assert drift_false_alarm(MIN_READINGS) <= DRIFT_FALSE_ALARM < drift_false_alarm(MIN_READINGS - 3)
+    rng = np.random.default_rng(16)
+    draws = 100_000
+    for n in (10, 15, 20):  # the shortest run allowed before (1.4 %), and rates large enough to measure
+        p = drift_false_alarm(n)
+        hits = np.count_nonzero(drift_of_thirds(rng.standard_normal((n, draws))) > DRIFT_FAIL)
+        assert abs(hits - draws * p) <= 4.5 * math.sqrt(draws * p * (1.0 - p)), (n, hits, draws * p)
+    # at the minimum the expected count is 0.77 of the 100 000 draws: Poisson, P(>= 7) = 1.5e-5
+    hits = np.count_nonzero(drift_of_thirds(rng.standard_normal((MIN_READINGS, draws))) > DRIFT_FAIL)
+    assert hits <= 6, hits
+    with pytest.raises(ValueError, match=r"inclinometer_s / inclinometer_period_s must give >= 30 readings, got "
+                                         r"2\.9 s / 0\.1 s = 29: fewer would let a healthy sensor fail the drift limit"):
+        CheckOptions(inclinometer_s=2.9)
+    assert CheckOptions(inclinometer_s=3.0, met_s=30.0).met_s == 30.0
+
+
 def test_read_noise_and_hot_pixels_on_synthetic_frames():
     rng = np.random.default_rng(2)
     shape = (256, 320)
@@ -138,7 +163,7 @@ def test_device_file_sets_limits_and_names_bad_keys(tmp_path):
 def test_devices_that_time_out_fail_or_end_the_phase_in_error():
     twin = build_twin(seed=0, faults=Faults(timeout_every={"inclinometer": 1, "turntable": 1}))
     res = run_check(twin.devices(), twin.nominal, only=["connect", "inclinometer", "turntable", "sync"],
-                    options=CheckOptions(inclinometer_s=2.0))
+                    options=CheckOptions(inclinometer_s=3.0))
     conn = res.phase("connect")
     assert conn.measurement("inclinometer.responds").value is False
     assert "simulated timeout" in conn.measurement("inclinometer.responds").note
@@ -170,7 +195,7 @@ def test_inclinometer_resolution_against_the_budget(nbytes, outcome):
     drv = RionInclinometer("inclinometer", se.register("check-rion", emu))
     drv.connect()
     try:
-        opts = CheckOptions(inclinometer_s=1.0, inclinometer_period_s=0.05)
+        opts = CheckOptions(inclinometer_s=1.5, inclinometer_period_s=0.05)
         res = run_check(DeviceSet(cameras={}, inclinometer=drv, clock=SystemClock()), nominal_device(),
                         options=opts, only=["inclinometer"])
     finally:
