@@ -4,7 +4,7 @@ A typer sub-app (``calibrate_app``) of the ``hil`` command (:mod:`hil.cli`)::
 
     hil calibrate plan --out plan.toml [--positions 8 --frames 10 --dwell 2 --period 1]
     hil calibrate capture --plan plan.toml --out session [--device nominal.toml] [--true-device head.toml]
-    hil calibrate solve session --device nominal.toml --out calibrated.toml [--gauge auto] [--fix-bias]
+    hil calibrate solve session --device nominal.toml --out calibrated.toml [--gauge auto] [--fix-bias] [--strict]
     hil calibrate report calibrated.toml --out report/
 
 Bad input ends with a one-line message naming the file and field and exit code 2 (never a
@@ -23,6 +23,9 @@ from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, mock_real_opt
                             refuse_options, say, say_devices, sub_app, uses_twin)
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
+
+#: Exit code of ``hil calibrate solve --strict`` on a FAIL verdict (as ``hil check`` on a failed check).
+EXIT_VERDICT_FAIL = 1
 
 calibrate_app = sub_app("Calibrate the cameras, mounts and inclinometer from star fields on a turntable.")
 
@@ -141,9 +144,12 @@ def solve_cmd(
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    strict: bool = typer.Option(False, "--strict", help="Exit with code 1 on a FAIL verdict (the files are written all "
+                                                        "the same)."),
 ):
     """Identify the stars, fit all frames at once, write the calibrated device file with uncertainties;
-    end with the verdict PASS / WARN / FAIL and its reasons (exit code 0 for all three: the files are written)."""
+    end with the verdict PASS / WARN / FAIL and its reasons. Exit code 0 for all three (the files are
+    written), with --strict 1 for FAIL; 2 for bad input."""
     from calibration.fit import FitOptions, calibrate_session
     from calibration.report import summary
     from calibration.result import fit_archive_path
@@ -163,7 +169,14 @@ def solve_cmd(
     s = summary(json.loads(fit_path.read_text(encoding="utf-8")))
     if json_out:
         print_json({k: s[k] for k in ("cameras", "shared", "gauge", "fit", "crossval", "verdict")})
-        return
+    else:
+        _print_solve_summary(s, res, dev_path, fit_path)
+    if strict and s["verdict"]["verdict"] == "FAIL":
+        raise typer.Exit(EXIT_VERDICT_FAIL)
+
+
+def _print_solve_summary(s: dict, res, dev_path: Path, fit_path: Path) -> None:
+    """The text summary of ``hil calibrate solve``: fit, cameras, bias, warnings, files, verdict."""
     f = s["fit"]
     out.print(f"{f['stars']} stars in {f['samples']} samples, {f['parameters']} parameters, {f['outliers']} outliers; "
               f"gauge {s['gauge']}", highlight=False)
