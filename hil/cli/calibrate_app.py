@@ -4,7 +4,7 @@ A typer sub-app (``calibrate_app``) of the ``hil`` command (:mod:`hil.cli`)::
 
     hil calibrate plan --out plan.toml [--positions 8 --frames 10 --dwell 2 --period 1]
     hil calibrate capture --plan plan.toml --out session [--device nominal.toml] [--true-device head.toml]
-    hil calibrate solve session --device nominal.toml --out calibrated.toml [--gauge auto] [--fix-bias]
+    hil calibrate solve session --device nominal.toml --out calibrated.toml [--gauge auto] [--fix-bias] [--strict]
     hil calibrate report calibrated.toml --out report/
 
 Bad input ends with a one-line message naming the file and field and exit code 2 (never a
@@ -19,10 +19,13 @@ from typing import Optional
 
 import typer
 
-from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, out, print_json, refuse_existing, refuse_options, say,
-                            sub_app)
+from hil.cli.common import (OVERWRITE_HELP, SEED_DEFAULT, console, mock_real_option, out, print_json, refuse_existing,
+                            refuse_options, say, say_devices, sub_app, uses_twin)
 from hil.cli.common import fail as _fail
 from hil.errors import HilError
+
+#: Exit code of ``hil calibrate solve --strict`` on a FAIL verdict (as ``hil check`` on a failed check).
+EXIT_VERDICT_FAIL = 1
 
 calibrate_app = sub_app("Calibrate the cameras, mounts and inclinometer from star fields on a turntable.")
 
@@ -37,11 +40,13 @@ def plan_cmd(
     tilt_reads: int = typer.Option(10, "--tilt-reads", min=1, help="Inclinometer readings averaged per frame."),
     start: float = typer.Option(0.0, "--start", help="First turntable angle (deg)."),
     device: Optional[Path] = typer.Option(None, "--device", help="Device file whose [turntable] limits the plan must respect."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Write a capture plan: positions spread over 360 deg with reversals, frames, dwell, weather limits."""
     from calibration.plan import check_plan, make_plan, plan_warnings
     from hil.device import load_device
 
+    refuse_existing([out_file], overwrite)
     try:
         plan = make_plan(positions, frames, dwell_s=dwell, period_s=period, tilt_reads=tilt_reads, start_deg=start)
         check_plan(plan, load_device(device) if device else None)
@@ -59,8 +64,8 @@ def capture_cmd(
     ctx: typer.Context,
     plan_file: Path = typer.Option(..., "--plan", help="Calibration plan (TOML, 'hil calibrate plan')."),
     out_dir: Path = typer.Option(..., "--out", help="Session folder to create."),
-    mock: bool = typer.Option(True, "--mock/--real", help="The digital twin (default) or the device file's connections."),
-    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head)."),
+    mock: Optional[bool] = mock_real_option(),
+    device: Optional[Path] = typer.Option(None, "--device", help="Nominal device file (default: the paper's head, on the twin)."),
     true_device: Optional[Path] = typer.Option(None, "--true-device", help="Twin only: the head as it really is (default: drawn from the budget)."),
     perturb: bool = typer.Option(False, "--perturb", help="Twin only: a true head off the nominal by the sizes the calibration is specified for (0.5 %, 20 px, arcmin, 10-30\")."),
     seed: int = typer.Option(SEED_DEFAULT, "--seed", help="Seed of the twin."),
@@ -79,27 +84,32 @@ def capture_cmd(
     from hil.device import load_device, nominal_device
     from hil.cli.common import open_devices
 
-    if mock:
+    try:
+        twin_run = uses_twin(mock, device)
+    except HilError as exc:
+        _fail(exc)
+    if twin_run:
         refuse_options(ctx, ("site", "dov", "reference"), "to the digital twin: its pillar has its own surveyed site, "
                                                          "deflection data and reference azimuth")
     else:
-        refuse_options(ctx, ("true_device", "perturb", "seed"), "to real devices (--real): they set the twin's head")
+        refuse_options(ctx, ("true_device", "perturb", "seed"), f"to real devices (the [connections] of {device}): "
+                                                                "they set the twin's head")
     try:
         plan = load_plan(plan_file)
         for w in plan_warnings(plan):
             say(w)
         nominal = load_device(device) if device else nominal_device()
-        if mock:
+        say_devices(twin_run, device, mock, seed if twin_run else None)
+        if twin_run:
             truth = load_device(true_device) if true_device else (
                 offset_device(nominal, np.random.default_rng(seed)) if perturb else None)
             twin = calibration_twin(nominal, truth, seed=seed)
             devices = twin.devices()
             kwargs = dict(device=twin.nominal, site=twin.site_info(), reference=twin.reference_info(), truth_source=twin)
         else:
-            if device is None:
-                raise HilError("--real needs --device with a [connections] table")
             if site is None:
-                raise HilError("--real needs --site LAT LON HEIGHT: the calibration models the sky at the surveyed site")
+                raise HilError(f"real devices (the [connections] of {device}) need --site LAT LON HEIGHT: the calibration "
+                               "models the sky at the surveyed site (--mock calibrates the twin)")
             devices, _ = open_devices(device, mock=False)
             site_obj = {"lat_deg": site[0], "lon_deg": site[1], "height_m": site[2]}
             if dov is not None:
@@ -135,9 +145,12 @@ def solve_cmd(
     crossval: bool = typer.Option(True, "--crossval/--no-crossval", help="Fit two halves apart and compare."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
+    strict: bool = typer.Option(False, "--strict", help="Exit with code 1 on a FAIL verdict (the files are written all "
+                                                        "the same)."),
 ):
     """Identify the stars, fit all frames at once, write the calibrated device file with uncertainties;
-    end with the verdict PASS / WARN / FAIL and its reasons (exit code 0 for all three: the files are written)."""
+    end with the verdict PASS / WARN / FAIL and its reasons. Exit code 0 for all three (the files are
+    written), with --strict 1 for FAIL; 2 for bad input."""
     from calibration.fit import FitOptions, calibrate_session
     from calibration.report import summary
     from calibration.result import fit_archive_path
@@ -157,7 +170,14 @@ def solve_cmd(
     s = summary(json.loads(fit_path.read_text(encoding="utf-8")))
     if json_out:
         print_json({k: s[k] for k in ("cameras", "shared", "gauge", "fit", "crossval", "verdict")})
-        return
+    else:
+        _print_solve_summary(s, res, dev_path, fit_path)
+    if strict and s["verdict"]["verdict"] == "FAIL":
+        raise typer.Exit(EXIT_VERDICT_FAIL)
+
+
+def _print_solve_summary(s: dict, res, dev_path: Path, fit_path: Path) -> None:
+    """The text summary of ``hil calibrate solve``: fit, cameras, bias, warnings, files, verdict."""
     f = s["fit"]
     out.print(f"{f['stars']} stars in {f['samples']} samples, {f['parameters']} parameters, {f['outliers']} outliers; "
               f"gauge {s['gauge']}", highlight=False)
