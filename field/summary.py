@@ -611,25 +611,26 @@ def robust_limits(values, keep=()) -> tuple[float, float]:
 
 
 def position_means(values, keys) -> dict:
-    """Each turntable position's mean of ``values`` and its sigma, the standard error of the mean
-    from the scatter of its fixes (std / sqrt(n), n - 1 in the std): {key: (mean, sem, n)}."""
+    """Each turntable position's mean of ``values`` and its number of finite values:
+    {key: (mean, n)}."""
     v = np.asarray(values, float)
     out = {}
     for key in dict.fromkeys(np.asarray(keys).tolist()):
         x = v[(np.asarray(keys) == key) & np.isfinite(v)]
-        sem = float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else float("nan")
-        out[key] = (float(x.mean()) if x.size else float("nan"), sem, int(x.size))
+        out[key] = (float(x.mean()) if x.size else float("nan"), int(x.size))
     return out
 
 
 def signed_error_figure(sample, keys, panels, title: str):
     """A figure of signed per-fix errors over a session: one row per panel, the errors against
-    the sample number coloured by turntable position (``keys``), each position's mean with its
-    sigma (:func:`position_means`) drawn over its samples, an optional dashed line (e.g. the
+    the sample number coloured by turntable position (``keys``), each position's mean
+    (:func:`position_means`) drawn over its samples with a band of plus and minus the 1-sigma
+    the panel states for that mean (``sigma``: {key: sigma}, the summary's), an optional dashed line (e.g. the
     combined estimate), zero marked, and a histogram of the errors beside the series. The axis is
     :func:`robust_limits`'s: points beyond it are drawn as triangles on the axis edge and counted
     in the legend, which sits outside the data. ``panels``: list of dicts with ``values``,
-    ``ylabel`` (with its unit), ``unit``, ``title`` and optional ``line`` = (value, label).
+    ``ylabel`` (with its unit), ``unit``, ``title`` and optional ``line`` = (value, label) and
+    ``sigma`` (no band for a position it does not hold).
     Returns the matplotlib Figure (not saved)."""
     from matplotlib.figure import Figure
 
@@ -648,14 +649,15 @@ def signed_error_figure(sample, keys, panels, title: str):
             m = (keys == key) & np.isfinite(y)
             inside = m & (y >= lo) & (y <= hi)
             ax.plot(sample[inside], y[inside], ".", ms=3, color=colour, label=f"turntable {key:g} deg")
-            mean, sem, n = means[key]
+            mean, n = means[key]
+            sig = (p.get("sigma") or {}).get(key, math.nan)
             if n:
                 xs = (sample[m].min(), sample[m].max())
                 ax.plot(xs, (mean, mean), "-", color=colour, lw=2.2)
-                if np.isfinite(sem):
-                    ax.fill_between(xs, mean - sem, mean + sem, color=colour, alpha=0.25, lw=0)
-                ax.plot([], [], "-", color=colour, lw=2.2,
-                        label=f"  mean {mean:+.2f} ± {sem:.2f} {p['unit']} (SEM, n={n})")
+                if np.isfinite(sig):
+                    ax.fill_between(xs, mean - sig, mean + sig, color=colour, alpha=0.25, lw=0)
+                band = f" ± {sig:.2f}" if np.isfinite(sig) else ""
+                ax.plot([], [], "-", color=colour, lw=2.2, label=f"  mean {mean:+.2f}{band} {p['unit']} (n={n})")
         low, high = np.isfinite(y) & (y < lo), np.isfinite(y) & (y > hi)
         edge = 0.015 * (hi - lo)
         ax.plot(sample[low], np.full(int(low.sum()), lo + edge), "v", color="crimson", ms=6)
@@ -694,8 +696,13 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
     keys = np.array([position_key(p) for p in tab.position])
     against = summary["scored_against"]
     ref = "the twin's truth" if against == "truth" else "the surveyed reference"
-    sigma = "sigma: standard error of each position's mean from the scatter of its fixes"
+    sigma = "band: each position's mean +- its 1-sigma as summary.json states it (combined.positions[].sigma)"
     comb = (summary.get("combined") or {}).get("signed") or {}
+    stated = {position_key(q["angle_deg"]): q["sigma"] for q in (summary.get("combined") or {}).get("positions", [])
+              if q.get("sigma")}
+
+    def sigmas(name):
+        return {k: v[name] for k, v in stated.items()}
     az_line = (summary.get("combined") or {}).get("errors", {}).get("geodetic_azimuth0_signed_arcsec")
 
     def with_line(key, unit):
@@ -704,12 +711,13 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
 
     pos = [{"values": signed["per_fix"][k], "unit": "m", "ylabel": f"{name} error (m)",
             "title": f"{name} error of each fix as solved (geodetic, solved minus {ref})",
-            "line": with_line(k, "m")}
-           for k, name in (("north_m", "north"), ("east_m", "east"))]
+            "line": with_line(k, "m"), "sigma": sigmas(sig)}
+           for k, name, sig in (("north_m", "north", "lat_m"), ("east_m", "east", "lon_m"))]
     az = [{"values": signed["per_fix"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
-           "title": f"azimuth error of each fix as solved (geodetic, solved minus {ref})"},
+           "title": f"azimuth error of each fix as solved (geodetic, solved minus {ref})",
+           "sigma": sigmas("azimuth_arcsec")},
           {"values": signed["corrected"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
-           "title": "the same with the inclinometer bias removed",
+           "title": "the same with the inclinometer bias removed", "sigma": sigmas("azimuth_arcsec"),
            "line": None if az_line is None else (az_line, f"combined estimate (X_B at turntable 0) {az_line:+.2f}\"")}]
     return {FIG9: signed_error_figure(tab.sample, keys, pos,
                                       f"Field session: signed position error (eq. 13 by component) against {ref}\n{sigma}"),

@@ -5,8 +5,6 @@ injected, the outlier must be drawn at the axis edge, the plotted values must be
 errors (negative ones stay negative) and every axis must say what it shows and in which unit.
 """
 
-import math
-
 import numpy as np
 import pytest
 
@@ -52,17 +50,22 @@ def test_axis_limits_ignore_an_outlier_which_is_marked_at_the_edge():
 
 
 def test_signed_values_means_and_sigmas_are_plotted():
+    """Each position's mean with a band of plus and minus the sigma the panel states for it (the
+    summary's), drawn as given; a position without a stated sigma gets no band."""
     sample, keys, y = _series(1)
-    fig = signed_error_figure(sample, keys, _panel(y), "t")
+    stated = {0.0: 0.9, 90.0: 1.1, 180.0: 0.7}
+    fig = signed_error_figure(sample, keys, [{**_panel(y)[0], "sigma": stated}], "t")
     ax = fig.axes[0]
     got = np.sort(_plotted_y(ax))
     assert np.array_equal(got, np.sort(y)) and (got < 0).sum() > 40  # signed, not |y|
     means = position_means(y, keys)
-    for key, (mean, sem, n) in means.items():
-        m = y[keys == key]
-        assert n == 50 and mean == pytest.approx(m.mean()) and sem == pytest.approx(m.std(ddof=1) / math.sqrt(50))
+    for key, (mean, n) in means.items():
+        assert n == 50 and mean == pytest.approx(y[keys == key].mean())
+    bands = [c.get_paths()[0].vertices[:, 1] for c in ax.collections]
+    assert sorted(round(float(b.max() - b.min()), 9) for b in bands) == sorted(round(2 * s, 9) for s in stated.values())
     texts = [t.get_text() for t in ax.get_legend().get_texts()]
-    assert any(f"{means[0.0][0]:+.2f} ± {means[0.0][1]:.2f} arcsec (SEM, n=50)" in t for t in texts)
+    assert any(f"{means[0.0][0]:+.2f} ± 0.90 arcsec (n=50)" in t for t in texts)
+    assert any(f"{means[270.0][0]:+.2f} arcsec (n=50)" in t for t in texts)
     # the legend sits outside the data: right of the histogram beside the series
     box = ax.get_legend().get_bbox_to_anchor().transformed(ax.transAxes.inverted())
     assert box.x0 > 1.0
@@ -124,11 +127,17 @@ def test_session_figures_plot_the_scorers_signed_errors():
     assert np.allclose(np.hypot(signed["north_m"], signed["east_m"]), dist, rtol=1e-4)
     assert np.all(np.sign(signed["north_m"]) == np.sign(glat - lat0))
     assert np.allclose(signed["azimuth_arcsec"], (gaz - truth_gaz) * 3600, atol=1e-6)
+    stated = [{"angle_deg": a, "sigma": {"lat_m": 5.0 + a / 90, "lon_m": 4.0, "azimuth_arcsec": 0.8}} for a in (0.0, 180.0)]
     figs = session_figures(tab, {"per_fix": signed, "corrected": signed},
                            {"scored_against": "truth", "combined": {"errors": {"geodetic_azimuth0_signed_arcsec": 1.0},
-                                                                   "signed": {"north_m": 2.0, "east_m": -3.0}}})
+                                                                   "signed": {"north_m": 2.0, "east_m": -3.0},
+                                                                   "positions": stated}})
     f9, f10 = figs["fig9_position_error.png"], figs["fig10_azimuth_error.png"]
-    assert "against the twin's truth" in f9._suptitle.get_text() and "standard error" in f9._suptitle.get_text()
+    assert "against the twin's truth" in f9._suptitle.get_text() and "1-sigma as summary.json" in f9._suptitle.get_text()
+    # the bands are the summary's per-position 1-sigma: north 5 m and 7 m, east 4 m, azimuth 0.8"
+    for ax, half in ((f9.axes[0], (5.0, 7.0)), (f9.axes[2], (4.0, 4.0)), (f10.axes[0], (0.8, 0.8))):
+        widths = [float(np.ptp(c.get_paths()[0].vertices[:, 1])) for c in ax.collections]
+        assert np.allclose(widths, 2 * np.array(half))
     assert np.allclose(np.sort(_plotted_y(f9.axes[0])), np.sort(signed["north_m"]))
     assert np.allclose(np.sort(_plotted_y(f9.axes[2])), np.sort(signed["east_m"]))
     assert np.allclose(np.sort(_plotted_y(f10.axes[0])), np.sort(signed["azimuth_arcsec"]))
