@@ -297,6 +297,7 @@ class Combined:
     dov_arcsec: tuple[float, float] = (0.0, 0.0)
     random_cov: np.ndarray = field(default_factory=lambda: np.full((3, 3), np.nan), repr=False)
     birge_ratio: float = math.nan
+    design: tuple | None = field(default=None, repr=False)
     sigma: dict | None = None
     geodetic_sigma: dict | None = None
     systematics: dict | None = None
@@ -312,22 +313,28 @@ class Combined:
                                                                   np.sqrt(np.diag(self.random_cov)).tolist()))}
         return out
 
-    def attach_sigma(self, syst, height_m: float = 0.0) -> None:
+    def attach_sigma(self, syst, height_m: float = 0.0, pixels: dict | None = None) -> None:
         """State the 1-sigma of the estimate and of each position's mean (:mod:`field.uncertainty`)
-        from the random covariance found by :func:`combine` and the session's systematics."""
-        from field.uncertainty import combined_covariance, geodetic_cov, sigma_dict
+        from the random covariance found by :func:`combine` and the session's systematics,
+        carried through the stars each position used (``pixels``:
+        :func:`field.uncertainty.star_pixels`; None: every camera's whole field)."""
+        from field.uncertainty import combined_covariance, combined_response, geodetic_cov, sigma_dict
 
+        pinv = None if self.design is None else np.linalg.pinv(self.design[0])
+        k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv)
+        # the positions' disagreement the shared sources explain is not an error of their own
+        self.random_cov = _random_cov(self.positions, self.design, e @ s @ e.T)[0]
         cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
-                                  self.azimuth0_deg, syst, self.bias_arcsec is not None)
+                                  self.azimuth0_deg, syst, self.bias_arcsec is not None, (k, s))
         self.sigma = sigma_dict(cov, self.lat_deg, self.lon_deg, height_m)
         self.geodetic_sigma = sigma_dict(geodetic_cov(cov, self.lat_deg, syst.deflection), self.geodetic["lat_deg"],
                                          self.geodetic["lon_deg"], height_m)
         self.systematics = syst.as_dict()
-        for p in self.positions:
+        t = math.tan(math.radians(self.lat_deg))
+        j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])
+        for p, r in zip(self.positions, per_position):
             pc = p.random_cov()
-            pc[2, 2] += syst.calibration[2, 2]
-            t = math.tan(math.radians(self.lat_deg))
-            j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])
+            pc[2, 2] += float(r[2] @ s @ r[2]) + syst.reference ** 2
             p.sigma = sigma_dict(j @ pc @ j.T, p.lat_deg, p.lon_deg, height_m)
 
     def _as_dict(self) -> dict:
@@ -420,7 +427,8 @@ def combine(lat_deg, lon_deg, az_deg, position_deg, turntable_deg=None, *, dov_a
     used[idx[used_local]] = True
     return Combined(lat0, lon0, az0, {"lat_deg": glat, "lon_deg": glon, "azimuth0_deg": gaz},
                     None if bias is None else (float(bias[0] / ARCSEC), float(bias[1] / ARCSEC)),
-                    positions, used, spread(c_lat), spread(c_lon), spread(c_az), (xi, eta), random_cov, birge)
+                    positions, used, spread(c_lat), spread(c_lon), spread(c_az), (xi, eta), random_cov, birge,
+                    design)
 
 
 def _std(v: np.ndarray) -> float:
@@ -435,11 +443,14 @@ def _scatter_arcsec(up: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
     return _std(d @ e), _std(d @ n)
 
 
-def _random_cov(positions: list[PositionEstimate], design) -> tuple[np.ndarray, float]:
+def _random_cov(positions: list[PositionEstimate], design, shared=None) -> tuple[np.ndarray, float]:
     """The random covariance (3, 3, arcsec^2) of the combined (d_E, d_N, d_A) before the
     systematics (field.uncertainty, item 1) and the Birge ratio of the positions' residuals
     (NaN without spare equations). A position of one fix has no scatter: the largest of the
-    others' is taken for it (NaN when no position has two fixes)."""
+    others' is taken for it (NaN when no position has two fixes). shared: (2 P, 2 P) covariance
+    (arcsec^2) of the positions' (E, N) means from the shared error sources
+    (:func:`field.uncertainty.combined_response`): the part of the residuals it explains is not
+    taken for an error of each position's own (it is not in the result: the caller adds it)."""
     sc = np.array([p.scatter_arcsec for p in positions], float)
     fill = np.nanmax(sc, axis=0) if np.isfinite(sc).any() else np.full(3, np.nan)
     sc = np.where(np.isfinite(sc), sc, fill)
@@ -461,7 +472,8 @@ def _random_cov(positions: list[PositionEstimate], design) -> tuple[np.ndarray, 
         # own (method of moments, E[r.r] = tr((I - H)(C + tau^2 I)), tr(I - H) = dof), inflated
         # by the Student factor dof / (dof - 2) for a variance estimated from dof residuals
         leave = np.eye(a.shape[0]) - a @ g
-        tau2 = max(0.0, (float(resid @ resid) - float(np.trace(leave @ c))) / dof)
+        known = c if shared is None else c + shared
+        tau2 = max(0.0, (float(resid @ resid) - float(np.trace(leave @ known))) / dof)
         c = c + np.eye(a.shape[0]) * tau2 * (dof / (dof - 2.0) if dof > 2 else 3.0)
     cov[:2, :2] = (g @ c @ g.T)[:2, :2]
     return cov, birge

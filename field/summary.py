@@ -253,7 +253,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     signed["corrected"] = {k: np.full(len(tab), np.nan) for k in signed["per_fix"]}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
-        attach_session_sigma(comb, session)
+        attach_session_sigma(comb, session, [(p, r.get("stars")) for r, p, ok in zip(used, tab.position, tab.ok) if ok])
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
              for a, b, c in zip(comb.corrected_lat_deg, comb.corrected_lon_deg, comb.corrected_az_deg)]
         g = np.array(g, float).reshape(-1, 3)
@@ -283,16 +283,18 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     return out, tab, {"per_fix": raw, "corrected": corrected, "signed": signed}
 
 
-def attach_session_sigma(comb, session: Session) -> None:
+def attach_session_sigma(comb, session: Session, fixes=()) -> None:
     """Give the combined estimate its 1-sigma (:mod:`field.uncertainty`) from the session's
-    systematics; without a readable device file the estimate stays without one."""
-    from field.uncertainty import session_systematics
+    systematics and the stars the solved ``fixes`` used ((plan angle, stars) pairs,
+    :func:`field.uncertainty.star_pixels`); without a readable device file the estimate stays
+    without one."""
+    from field.uncertainty import session_systematics, star_pixels
 
     try:
         syst = session_systematics(session)
     except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
         return
-    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0), star_pixels(fixes) or None)
 
 
 def measured_deflection(comb, session: Session) -> dict:
@@ -787,6 +789,7 @@ class RunningStats:
         self.pos: list[float] = []
         self.az: list[float] = []
         self._astro: list[tuple] = []
+        self._stars: list[tuple] = []  # (plan angle, the fix's stars): field.uncertainty.star_pixels
         self.combined: dict | None = None
         self.device_errors: Counter = Counter()
         self.device_last_error: dict[str, str] = {}
@@ -815,6 +818,7 @@ class RunningStats:
             self.pos.append(row["position_m"])
             self.az.append(row["azimuth_arcsec"])
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
+            self._stars.append((self._astro[-1][3], fix.stars))
             if self.solved % self.combine_every == 0:
                 self._combine()
                 sig = (self.combined or {}).get("sigma")
@@ -831,7 +835,10 @@ class RunningStats:
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
         if self.systematics is not None:
-            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0))
+            from field.uncertainty import star_pixels
+
+            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0),
+                              star_pixels(self._stars) or None)
         err = self.scorer.combined(comb)
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),

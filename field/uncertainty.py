@@ -48,6 +48,8 @@ from pathlib import Path
 
 import numpy as np
 
+ARCSEC_RAD = math.radians(1.0 / 3600.0)
+
 #: Finite-difference steps of the calibration Jacobian per camera parameter (f, c_u, c_v in px,
 #: k1, k2, p1, p2, A, E, FixAng in deg): small against their sigmas, large against rounding.
 _STEPS = np.array([0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5])
@@ -57,16 +59,23 @@ _STEPS = np.array([0.05, 0.05, 0.05, 1e-4, 1e-4, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5])
 class Systematics:
     """The session-wide error sizes (1-sigma arcsec) that the fixes share.
 
-    calibration: (3, 3) covariance of (b_rho, b_tau, d_A) arcsec^2 from the calibration;
-    calibration_source: where it came from; tilt_bias, refraction: per-axis sigma of the
-    inclinometer bias and of the refraction model's tilt; deflection: RMS error (xi, eta) of
-    the deflection data."""
+    calibration: (3, 3) covariance of (b_rho, b_tau, d_A) arcsec^2 from the calibration over
+    every camera's whole field (the reference's sigma in d_A), as stated in summary.json;
+    calibration_source: where it came from; tilt_bias: per-axis sigma of the inclinometer bias;
+    refraction: sigma of the refraction model's error at 45 deg elevation; deflection: RMS error
+    (xi, eta) of the deflection data; camera_cov: the cameras' parameter covariance (10 C x 10 C,
+    :data:`calibration.model.CAMERA_PARAMS` per camera) and device: the device solved with, from
+    which :func:`position_response` carries the calibration and refraction errors through the
+    stars each position used; reference: 1-sigma (arcsec) of the reference azimuth."""
 
     calibration: np.ndarray
     calibration_source: str
     tilt_bias: float
     refraction: float
     deflection: tuple[float, float]
+    camera_cov: np.ndarray | None = None
+    device: object = None
+    reference: float = 0.0
 
     def as_dict(self) -> dict:
         c = self.calibration
@@ -82,28 +91,145 @@ def _rms(src) -> float:
 
 def calibration_effect_cov(device, cov: np.ndarray) -> np.ndarray:
     """(3, 3) covariance (arcsec^2) of (b_rho, b_tau, d_A) of :func:`calibration.model.calibration_tilt_arcsec`
-    for a device whose cameras' parameters (per camera :data:`calibration.model.CAMERA_PARAMS`,
-    cameras in order) have covariance ``cov`` (10 C x 10 C, the parameters' own units)."""
-    from calibration.model import camera_vector, camera_with_vector
-    from calibration.model import calibration_tilt_arcsec
+    over every camera's whole field for a device whose cameras' parameters (per camera
+    :data:`calibration.model.CAMERA_PARAMS`, cameras in order) have covariance ``cov`` (10 C x
+    10 C, the parameters' own units)."""
+    jac = body_rotation_response(device, cov)
+    return jac @ cov[: jac.shape[1], : jac.shape[1]] @ jac.T
 
-    cams = list(device.cameras)
+
+#: The small rotation omega (body frame) of a linear Wahba fit as (b_rho, b_tau, d_A), the signs
+#: of :func:`calibration.model.calibration_tilt_arcsec` (rays seen rotated into the true ones).
+_OMEGA_TO_TILT = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+
+
+def _pixel_sets(device, pixels: dict | None, grid: tuple[int, int] = (17, 13)) -> list:
+    """[(camera index, camera, u, v, weight)] of ``pixels`` ({camera: (u, v, weight)}), or of
+    a grid over every camera's whole field (weight 1, as :func:`calibration.model.calibration_tilt_arcsec`)."""
+    out = []
+    for i, cam in enumerate(device.cameras):
+        if pixels is None:
+            u, v = (g.ravel() for g in np.meshgrid(np.linspace(0, cam.width - 1, grid[0]),
+                                                   np.linspace(0, cam.height - 1, grid[1])))
+            out.append((i, cam, u, v, np.ones(u.size)))
+        elif cam.name in pixels:
+            out.append((i, cam, *(np.asarray(x, float) for x in pixels[cam.name])))
+    return out
+
+
+def body_rotation_response(device, cov: np.ndarray, pixels: dict | None = None, refraction: bool = False) -> np.ndarray:
+    """(3, 10 C [+ 1]) derivative of the body rotation (b_rho, b_tau, d_A) arcsec that a Wahba
+    solve over ``pixels`` ({camera: (u, v, weight)}, the stars a position used; None: every
+    camera's whole field) sees, by each camera parameter (its own unit; zero where ``cov``
+    gives it no variance) and, with ``refraction``, by one arcsec of refraction model error.
+
+    To first order the fit turns the rays b_i by omega = H^-1 sum_i w_i b_i x d_i, with
+    H = sum_i w_i (I - b_i b_i^T) and d_i the true ray minus the one the solver computes
+    (:func:`hil.wahba.attitude_covariance`'s linearisation): for a camera parameter d_i is the
+    ray's change (central differences of :data:`_STEPS`) on that camera's stars; for the
+    refraction model error (the budget's value at 45 deg, times cot(e) at elevation e) each
+    star is lifted towards the zenith (Z_B of a level head) by cot(e) arcsec. Both vanish from
+    the tilt for three cameras placed symmetrically with stars spread alike, not when one camera
+    holds more stars than another."""
+    from calibration.model import camera_vector, camera_with_vector
+
+    sets = _pixel_sets(device, pixels)
     npc = len(_STEPS)
-    jac = np.zeros((3, npc * len(cams)))
-    for i, cam in enumerate(cams):
+    out = np.zeros((3, npc * len(device.cameras) + (1 if refraction else 0)))
+    if not sets:
+        return out
+    rays = [cam.unproject_body(u, v) for _, cam, u, v, _ in sets]
+    b, w = np.vstack(rays), np.concatenate([s[4] for s in sets])
+    h_inv = np.linalg.inv(np.einsum("n,nij->ij", w, np.eye(3)[None] - b[:, :, None] * b[:, None, :]))
+    to_tilt = _OMEGA_TO_TILT @ h_inv / ARCSEC_RAD
+    for (i, cam, u, v, wt), r in zip(sets, rays):
         p0 = camera_vector(cam)
         for k in range(npc):
             if cov[i * npc + k, i * npc + k] <= 0.0:
                 continue
-            cols = []
-            for sign in (1.0, -1.0):
-                p = p0.copy()
-                p[k] += sign * _STEPS[k]
-                moved = cams.copy()
-                moved[i] = camera_with_vector(cam, p)
-                cols.append(np.array(calibration_tilt_arcsec(device, device.with_cameras(moved))))
-            jac[:, i * npc + k] = (cols[0] - cols[1]) / (2.0 * _STEPS[k])
-    return jac @ cov[: jac.shape[1], : jac.shape[1]] @ jac.T
+            p_plus, p_minus = p0.copy(), p0.copy()
+            p_plus[k] += _STEPS[k]
+            p_minus[k] -= _STEPS[k]
+            d = (camera_with_vector(cam, p_plus).unproject_body(u, v)
+                 - camera_with_vector(cam, p_minus).unproject_body(u, v)) / (2.0 * _STEPS[k])
+            out[:, i * npc + k] = to_tilt @ (wt[:, None] * np.cross(r, d)).sum(0)
+    if refraction:
+        z = np.clip(b[:, 2], -0.999999, 0.999999)
+        up = np.array([0.0, 0.0, 1.0]) - z[:, None] * b
+        up /= np.linalg.norm(up, axis=1, keepdims=True)
+        lift = np.sqrt(1.0 - z * z) / z * ARCSEC_RAD   # cot(e) arcsec, e = asin(z)
+        out[:, -1] = to_tilt @ (w[:, None] * np.cross(b, -lift[:, None] * up)).sum(0)
+    return out
+
+
+def position_response(syst: "Systematics", pixels: dict | None) -> tuple[np.ndarray, np.ndarray]:
+    """The shared error sources acting on one position's mean: (R, S), R (3, m) the derivative
+    of the body rotation (b_rho, b_tau, d_A) arcsec the solver sees with the stars the position
+    used (``pixels``, {camera: (u, v, weight)}; None: every camera's whole field) by each
+    source (:func:`body_rotation_response`), S (m, m) the sources' covariance: the cameras'
+    parameters (syst.camera_cov) and the refraction model error (syst.refraction). Empty
+    without a device."""
+    if syst.device is None or syst.camera_cov is None:
+        return np.zeros((3, 0)), np.zeros((0, 0))
+    n = 10 * len(syst.device.cameras)
+    r = body_rotation_response(syst.device, syst.camera_cov, pixels, refraction=True)
+    s = np.zeros((n + 1, n + 1))
+    s[:n, :n] = syst.camera_cov[:n, :n]
+    s[n, n] = syst.refraction ** 2
+    return r, s
+
+
+def star_pixels(fixes, cell_px: float = 16.0) -> dict:
+    """{position key: {camera: (u, v, weight)}} of the stars the solved fixes used. ``fixes``:
+    iterable of (plan turntable angle deg, the fix record's ``stars`` list). The uses are pooled
+    in cells of ``cell_px`` (a star tracked over many fixes is one cell): u, v the cell's mean,
+    weight its number of uses, as the fixes weigh them."""
+    from field.plans import position_key
+
+    pool: dict = {}
+    for angle, stars in fixes:
+        per = pool.setdefault(position_key(angle), {})
+        for st in stars or ():
+            if st.get("used"):
+                cell = per.setdefault(st["camera"], {}).setdefault(
+                    (round(float(st["u"]) / cell_px), round(float(st["v"]) / cell_px)), [])
+                cell.append((float(st["u"]), float(st["v"])))
+    return {key: {cam: tuple(np.array(x) for x in zip(*[(*np.mean(c, axis=0), len(c)) for c in cells.values()]))
+                  for cam, cells in per.items()}
+            for key, per in pool.items() if per}
+
+
+def _body_to_en(azimuth_deg: float) -> np.ndarray:
+    """(2, 2) (b_rho, b_tau) -> (d_E, d_N) for X_B at ``azimuth_deg``: a body-fixed tilt
+    (b_rho along X_B, b_tau along Y_B = U x X_B) as a displacement of the vertical."""
+    a = math.radians(azimuth_deg)
+    return np.array([[math.sin(a), -math.cos(a)], [math.cos(a), math.sin(a)]])
+
+
+def combined_response(syst: "Systematics", positions, pixels: dict | None, design_pinv) -> tuple:
+    """(K, S, per_position, E): K (3, m) the derivative of the combined (d_E, d_N, d_A) arcsec by
+    each shared source (:func:`position_response`), S (m, m) their covariance, per position
+    its R (3, m), and E (2 P, m) the derivative of the positions' (d_E, d_N) means. Each position p sees its own body rotation R_p (its stars), turned to east /
+    north by the azimuth A_p of X_B there; the least squares y_p = u + M_p b (design_pinv: its
+    pseudo-inverse, rows u_E, u_N, b_rho, b_tau) takes what turns with the table into the bias
+    and leaves the rest in u; with no design (one position, bias not estimated) u is the
+    positions' mean. The azimuth is the mean of the positions' d_A."""
+    from field.plans import position_key
+
+    rs, s = [], np.zeros((0, 0))
+    for p in positions:
+        r, s = position_response(syst, None if pixels is None else pixels.get(position_key(p.angle_deg)))
+        rs.append(r)
+    m = s.shape[0]
+    if m == 0 or any(r.shape[1] != m for r in rs):   # a position without stars: the whole field for all
+        rs = [position_response(syst, None)[0] for _ in positions]
+        s = position_response(syst, None)[1]
+        m = s.shape[0]
+    e = np.vstack([_body_to_en(p.azimuth0_deg + p.turntable_deg) @ r[:2] for p, r in zip(positions, rs)])
+    k = np.zeros((3, m))
+    k[:2] = design_pinv[:2] @ e if design_pinv is not None else e.reshape(len(positions), 2, m).mean(0)
+    k[2] = np.mean([r[2] for r in rs], axis=0)
+    return k, s, rs, e
 
 
 def budget_camera_cov(device, budget) -> np.ndarray:
@@ -166,7 +292,7 @@ def session_systematics(session, budget=None) -> Systematics:
     effect[2, 2] += ref_sigma ** 2   # the gauge's reference azimuth: its survey error is in every azimuth
     return Systematics(effect, source, budget["tilt.bias"].expected_std,
                        budget["refraction.model"].expected_std,
-                       (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])))
+                       (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])), cov, device, ref_sigma)
 
 
 def _metres_per_arcsec(lat_deg: float, lon_deg: float, h: float = 0.0) -> float:
@@ -194,21 +320,20 @@ def geodetic_cov(cov: np.ndarray, lat_deg: float, deflection: tuple[float, float
 
 
 def combined_covariance(random_u: np.ndarray, var_a: float, lat_deg: float, az0_deg: float, syst: Systematics,
-                        bias_estimated: bool) -> np.ndarray:
+                        bias_estimated: bool, shared: tuple) -> np.ndarray:
     """(3, 3) astronomic covariance of (d_E, d_N, d_A) arcsec^2 (module docstring).
 
     random_u: (2, 2) random covariance of the plumb line (E, N); var_a: random variance of the
-    azimuth of X_B at turntable 0; bias_estimated: the plan separates the bias (>= 2 positions)."""
-    c = np.zeros((3, 3))
-    c[:2, :2] = random_u
-    c[2, 2] = var_a + syst.calibration[2, 2]
+    azimuth of X_B at turntable 0; bias_estimated: the plan separates the bias (>= 2 positions);
+    shared: (K, S) of :func:`combined_response`, the calibration and refraction errors carried
+    through the stars each position used."""
+    k, s = shared
+    c = k @ s @ k.T
+    c[:2, :2] += random_u
+    c[2, 2] += var_a + syst.reference ** 2
     if not bias_estimated:
-        a = math.radians(az0_deg)
-        rot = np.array([[math.sin(a), -math.cos(a)], [math.cos(a), math.sin(a)]])   # (rho, tau) -> (E, N)
-        body = syst.calibration[:2, :2] + np.eye(2) * (syst.tilt_bias ** 2 + syst.refraction ** 2)
-        c[:2, :2] += rot @ body @ rot.T
-        c[:2, 2] += rot @ syst.calibration[:2, 2]
-        c[2, :2] = c[:2, 2]
+        rot = _body_to_en(az0_deg)
+        c[:2, :2] += rot @ (np.eye(2) * syst.tilt_bias ** 2) @ rot.T
     t = math.tan(math.radians(lat_deg))
     j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])   # d_A += tan(Phi) d_E
     return j @ c @ j.T

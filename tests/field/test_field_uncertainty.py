@@ -21,7 +21,9 @@ from hil.units import ARCSEC
 LAT, LON, AZ0 = 43.8, 125.4, 30.0
 
 
-def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10):
+def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10, shared=None):
+    """A four-position session's combined estimate; shared: (4, 2) east / north error (arcsec)
+    of each position's fixes from a shared source."""
     angles = np.repeat([0.0, 90.0, 180.0, 270.0], n)
     az = AZ0 + angles
     x, y, up = level_axes(np.full(angles.size, LAT), np.full(angles.size, LON), az)
@@ -29,6 +31,8 @@ def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10):
     east /= np.linalg.norm(east, axis=1, keepdims=True)
     north = np.cross(up, east)
     offs = rng.normal(0.0, per_position, (4, 2)).repeat(n, axis=0) + rng.normal(0.0, per_fix, (angles.size, 2))
+    if shared is not None:
+        offs += np.repeat(shared, n, axis=0)
     u = up + ARCSEC * (bias[0] * x + bias[1] * y + offs[:, :1] * east + offs[:, 1:] * north)
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     lat, lon = lat_lon_deg(u)
@@ -61,3 +65,69 @@ def test_measured_deflection_inverts_eqs_11_12(lat):
         big_phi, big_lam, _ = geodetic_to_astronomic(lat, 179.9999, 10.0, xi, eta)
         got = measured_deflection_arcsec(big_phi, big_lam, lat, 179.9999)
         assert got == pytest.approx((xi, eta), abs=1e-6)
+
+
+def test_linear_body_rotation_is_the_wahba_fit_of_the_moved_rays():
+    """body_rotation_response's first-order Wahba rotation times a device error drawn from the
+    budget's sizes equals calibration_tilt_arcsec (the SVD fit of the moved rays, whole field)
+    up to the second order: the errors are ~1e-5 rad, so the terms dropped are ~1e-5 of the
+    result (bound 1e-3 relative + 1e-4")."""
+    from calibration.model import calibration_tilt_arcsec, camera_vector, camera_with_vector
+    from field.uncertainty import body_rotation_response, budget_camera_cov
+    from hil.budget import load_budget
+    from hil.device import nominal_device
+
+    dev = nominal_device()
+    cov = budget_camera_cov(dev, load_budget(None))
+    jac = body_rotation_response(dev, cov)
+    rng = np.random.default_rng(5)
+    for _ in range(3):
+        dc = rng.multivariate_normal(np.zeros(len(cov)), cov)
+        moved = dev.with_cameras([camera_with_vector(c, camera_vector(c) + dc[10 * i: 10 * i + 10])
+                                  for i, c in enumerate(dev.cameras)])
+        want = np.array(calibration_tilt_arcsec(dev, moved))
+        assert jac @ dc == pytest.approx(want, rel=1e-3, abs=1e-4)
+
+
+def _pixels(counts, rng, dev):
+    """{camera: (u, v, weight)}: counts[i] stars spread over camera i's field."""
+    return {c.name: (rng.uniform(0, c.width - 1, n), rng.uniform(0, c.height - 1, n), np.ones(n))
+            for c, n in zip(dev.cameras, counts) if n}
+
+
+def test_combined_sigma_is_honest_when_the_calibration_acts_through_unequal_star_fields():
+    """Fixes of a four-position plan whose positions see a device error (the cameras' mount
+    angles, drawn from the budget's sizes, so 1.2" / 1.2" / 5") through their own stars: one
+    camera holds more stars than another, and which one changes from position to position, so
+    the error does not turn with the table and is not taken out with the bias. Stated with
+    those stars (star_pixels' form), the std of error / sigma over 300 draws is within the
+    band of the module docstring; stated over the whole field (the same stars in every
+    position), the device's share is missed: the ratio leaves the band (measured: 1.00, 1.03
+    with, 1.5-1.9 without)."""
+    from field.uncertainty import budget_camera_cov, combined_response
+    from hil.budget import load_budget
+    from hil.device import nominal_device
+
+    dev = nominal_device()
+    cov = budget_camera_cov(dev, load_budget(None))
+    cov[np.arange(len(cov)) % 10 < 7] = 0.0   # only the mount angles: the loops stay short
+    cov[:, np.arange(len(cov)) % 10 < 7] = 0.0
+    syst = Systematics(np.zeros((3, 3)), "model", 4.2, 0.0, (0.7, 0.7), cov, dev, 0.0)
+    rng = np.random.default_rng(18)
+    counts = [(40, 10, 5), (5, 40, 10), (10, 5, 40), (40, 5, 10)]
+    pixels = {a: _pixels(c, rng, dev) for a, c in zip((0.0, 90.0, 180.0, 270.0), counts)}
+    base = _session(rng, per_position=0.0)
+    k, s, per, e = combined_response(syst, base.positions, pixels, np.linalg.pinv(base.design[0]))
+    ratios = {"stars": [], "field": []}
+    for i in range(200):
+        dc = rng.multivariate_normal(np.zeros(len(cov)), cov)
+        c = _session(rng, per_position=0.0, shared=(e[:, : len(dc)] @ dc).reshape(4, 2))
+        for key, px in (("stars", pixels), ("field", None))[: 2 if i < 100 else 1]:
+            c.attach_sigma(syst, 0.0, px)
+            ratios[key].append([(c.lat_deg - LAT) * 3600.0 / c.sigma["lat_arcsec"],
+                                (c.lon_deg - LON) * 3600.0 / c.sigma["lon_arcsec"]])
+    band = {k: 4.0 / math.sqrt(2.0 * (len(v) - 1)) for k, v in ratios.items()}
+    std = np.std(np.array(ratios["stars"]), axis=0, ddof=1)
+    field = np.std(np.array(ratios["field"]), axis=0, ddof=1)
+    assert np.all(np.abs(std - 1.0) < band["stars"]), std
+    assert np.any(field > 1.0 + band["field"]), field
