@@ -7,29 +7,28 @@ at U) and the azimuth error. Latitude and longitude follow as ``d_Phi = d_N`` an
 
 Three kinds of error, added as covariances (docs/field.md, "The combined estimate's 1-sigma"):
 
-1. **Random**, from the data: within position p the fixes' scatter (standard deviations s_E,
+1. **Shared by every fix of the session**, carried through the stars each position used (the
+   scatter cannot see them): the calibration, the device's parameter covariance (the fit
+   archive's, else the budget's ``device.*`` sizes), and the refraction model error
+   (``refraction.model`` at 45 deg, times cot(e)). Position p's stars see the small body
+   rotation of a linear Wahba fit (:func:`body_rotation_response`), an equivalent inclinometer
+   bias (b_rho, b_tau) and an azimuth turn d_A; (b_rho, b_tau) is turned to east / north by the
+   azimuth A_p of X_B there (``d_E = b_rho sin A_p - b_tau cos A_p``,
+   ``d_N = b_rho cos A_p + b_tau sin A_p``) and the least squares ``y_p = u + M_p b``
+   (field.plans eq. (2), ``G = (A^T A)^-1 A^T``) takes what turns with the table into the bias:
+   the rest stays in u (:func:`combined_response`). It is not zero when one camera holds more
+   stars than another and which one changes with the position. The azimuth takes the mean of
+   the positions' d_A, and the stated 1-sigma of the reference azimuth a "reference"-gauge
+   calibration was tied to (the archive's ``shared.reference_sigma_arcsec``). The inclinometer
+   bias (the budget's ``tilt.bias``) turns with the table: with one position it stays, rotated
+   to east / north.
+2. **Random**, from the data: within position p the fixes' scatter (standard deviations s_E,
    s_N of the plumb lines about the position's mean, s_A of the azimuths of X_B at turntable 0)
-   gives the mean's covariance ``C_p = diag(s_E^2, s_N^2) / n_p``, ``s_A^2 / n_p``. The
-   least-squares combination ``y_p = u + M_p b`` (field.plans eq. (2)) propagates them:
-   ``C_u = G C G^T`` with ``G = (A^T A)^-1 A^T``. With more equations than unknowns
-   (2 P > 4) the positions' own residuals check C: when their chi-square per degree of freedom
-   exceeds 1 (the positions disagree more than their fixes' scatter says), C_u is scaled by it
-   (the Birge ratio). The azimuth ``A0 = mean_p A0_p`` has ``s_A^2 = sum_p s_A,p^2 / (n_p P^2)``.
-2. **Shared by every fix of the session** (the scatter cannot see them):
-
-   * the calibration: the device's parameter covariance (the fit archive's, else the budget's
-     ``device.*`` sizes) propagated to the body rotation w that the solver sees
-     (:func:`calibration.model.calibration_tilt_arcsec`: an equivalent inclinometer bias
-     (b_rho, b_tau) and an azimuth turn d_A) by a numerical Jacobian; and the stated 1-sigma
-     of the reference azimuth a "reference"-gauge calibration was tied to (the archive's
-     ``shared.reference_sigma_arcsec``): its survey error turns every azimuth;
-   * the inclinometer bias (the budget's ``tilt.bias``) and the refraction model error
-     (``refraction.model``, which lifts every star towards the zenith: a body-fixed tilt for a
-     level head). Both turn with the table, as do the calibration's b_rho, b_tau: a plan of
-     two or more positions estimates them with the bias and they leave the result; with one
-     position they stay, rotated to east/north by the azimuth A0 of X_B
-     (``d_E = b_rho sin A0 - b_tau cos A0``, ``d_N = b_rho cos A0 + b_tau sin A0``);
-   * the calibration's azimuth turn d_A stays in the azimuth on every plan.
+   gives the mean's covariance ``C_p = diag(s_E^2, s_N^2) / n_p``, ``s_A^2 / n_p``, propagated
+   as ``C_u = G C G^T``. With more equations than unknowns (2 P > 4) the positions' residuals
+   check C: what they disagree by beyond C and item 1's share is an error of each position's
+   own (field.plans._random_cov). The azimuth ``A0 = mean_p A0_p`` has
+   ``s_A^2 = sum_p s_A,p^2 / (n_p P^2)``.
 3. **The vertical's error turns the azimuth**: A is re-referred to the combined vertical, so
    ``d_A += tan(Phi) d_E`` (eq. 12's form), with the correlation it implies.
 

@@ -1,0 +1,147 @@
+"""Is the combined estimate's stated 1-sigma honest? Twin sessions over many seeds, scored.
+
+``.venv/bin/python benchmarks/sigma_honesty.py [--seeds 1-30] [--samples 40] [--keep DIR] [--calibrated]``
+
+Each seed is one session of the paper's field twin (``field.runner.run_twin_session``: the
+four-position plan, ``--samples`` in all, 4 x 10 by default, no recording, no frames), solved
+with the nominal device (the calibration term is then the budget's ``device.*`` sizes), or with
+``--calibrated`` with that seed's own calibration night
+(``field.calibration_night.calibrate_field_head``). The summary's
+``combined.normalised_errors`` is the signed true error over the stated sigma; over n seeds its
+standard deviation should be 1 within the chi distribution's 2-sigma band
+1 +- 2 / sqrt(2 (n - 1)). A second table splits the true errors (astronomic, arcsec, east /
+north / azimuth) into the shares the twin's recorded draws explain, through the same response
+the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device
+minus the nominal, as the session.json ``truth.device`` records it) and the refraction model
+error (``truth.session_draws``), and what is left beside the random part the fixes' scatter gives.
+
+``--keep DIR`` keeps the sessions (DIR/sNN) and reuses those already there, so the table can be
+made again after a change of field/uncertainty.py without new sessions (the summary is made
+again from each session's files). Prints the tables; exit code 0 when every ratio is in its band.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import shutil
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import numpy as np  # noqa: E402
+
+
+def seed_list(text: str) -> list[int]:
+    """``1-30`` or ``1,2,5`` or a mix."""
+    out = []
+    for part in text.split(","):
+        lo, _, hi = part.partition("-")
+        out += list(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def run_seed(folder: Path, seed: int, samples: int, calibrated: bool) -> None:
+    """One twin session of ``seed`` into ``folder`` (skipped when its fixes are there)."""
+    from field.runner import RunConfig, run_twin_session
+
+    if (folder / "fixes.jsonl").is_file() and (folder / "summary.json").is_file():
+        return
+    if folder.exists():
+        shutil.rmtree(folder)
+    calibration = None
+    if calibrated:
+        from field.calibration_night import calibrate_field_head
+
+        night = folder.parent / f"cal{seed:02d}"
+        if not (night / "calibrated.toml").is_file():
+            calibrate_field_head(night, seed=seed, crossval=False, report=False)
+        calibration = night / "calibrated.toml"
+    run_twin_session(folder, seed=seed, calibration=calibration,
+                     config=RunConfig(samples=samples, recording=False, frame_every=0))
+
+
+def score(folder: Path) -> dict:
+    """The normalised errors of a session (summary made again from its files) and its true
+    errors split by source: {ratio: (lat, lon, az), err, device, refraction, random: (E, N, A)}."""
+    from calibration.model import camera_vector
+    from field.summary import read_fixes, summarize
+    from field.uncertainty import combined_response, session_systematics, star_pixels
+    from hil.device import parse_device
+    from hil.session import Session
+
+    summary, _, _ = summarize(folder)
+    comb = summary["combined"]
+    ne = comb["normalised_errors"]["astronomic"]
+    sg = comb["astronomic"]["sigma"]
+    cos_lat = math.cos(math.radians(comb["astronomic"]["lat_deg"]))
+    err = np.array([ne["lon"] * sg["lon_arcsec"] * cos_lat, ne["lat"] * sg["lat_arcsec"], ne["azimuth0"] * sg["azimuth_arcsec"]])
+    # the draws' shares, through the sigma's own response
+    from field.plans import combine
+
+    session = Session(folder)
+    syst = session_systematics(session)
+    recs = [r for r in read_fixes(folder / "fixes.jsonl") if r.get("ok")]
+    ang = [r["astronomic"] for r in recs]
+    c = combine([a["lat_deg"] for a in ang], [a["lon_deg"] for a in ang], [a["azimuth_deg"] for a in ang],
+                [r["plan_turntable_deg"] for r in recs], [r.get("turntable_deg", np.nan) for r in recs])
+    pinv = None if c.design is None else np.linalg.pinv(c.design[0])
+    k, _, _, _ = combined_response(syst, c.positions, star_pixels([(r["plan_turntable_deg"], r["stars"]) for r in recs]), pinv)
+    true = parse_device(session.truth["device"])
+    dc = np.concatenate([camera_vector(t) - camera_vector(n) for t, n in zip(true.cameras, syst.device.cameras)])
+    refr = float(session.truth["session_draws"]["refraction_error_arcsec"])
+    rnd = comb["uncertainty"]["random_sigma_arcsec"]
+    return {"ratio": np.array([ne["lat"], ne["lon"], ne["azimuth0"]]), "err": err, "device": k[:, : dc.size] @ dc,
+            "refraction": k[:, -1] * refr if k.shape[1] > dc.size else np.zeros(3),
+            "random": np.array([rnd["east"], rnd["north"], rnd["azimuth0"]])}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--seeds", default="1-30")
+    ap.add_argument("--samples", type=int, default=40)
+    ap.add_argument("--keep", type=Path, default=None, help="keep (and reuse) the sessions in this folder")
+    ap.add_argument("--calibrated", action="store_true", help="a calibration night per seed, solved with it")
+    args = ap.parse_args(argv)
+    seeds = seed_list(args.seeds)
+    root = args.keep or Path(tempfile.mkdtemp(prefix="sigma-honesty-"))
+    rows, t0 = [], time.time()
+    for i, s in enumerate(seeds):
+        folder = root / f"s{s:02d}"
+        run_seed(folder, s, args.samples, args.calibrated)
+        rows.append(score(folder))
+        print(f"  seed {s}: {i + 1}/{len(seeds)} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
+    n = len(rows)
+    ratio = np.array([r["ratio"] for r in rows])
+    half = 2.0 / math.sqrt(2.0 * (n - 1))
+    sd = ratio.std(axis=0, ddof=1)
+    device = "calibrated (a night per seed)" if args.calibrated else "nominal (budget device.* sizes)"
+    print(f"\nstd of true error / stated sigma, astronomic: {n} seeds ({args.seeds}), {args.samples} samples, "
+          f"device {device}")
+    print(f"{'':10s}{'std':>7s}{'mean':>7s}{'rms':>7s}   band (2 sigma)")
+    ok = True
+    for j, name in enumerate(("latitude", "longitude", "azimuth")):
+        inside = abs(sd[j] - 1.0) <= half
+        ok &= bool(inside)
+        print(f"{name:10s}{sd[j]:7.2f}{ratio[:, j].mean():7.2f}{math.sqrt(np.mean(ratio[:, j] ** 2)):7.2f}   "
+              f"[{1 - half:.2f}, {1 + half:.2f}] {'ok' if inside else 'OUT'}")
+
+    def rms(key):
+        return np.sqrt(np.mean(np.array([r[key] for r in rows]) ** 2, axis=0))
+
+    left = np.sqrt(np.mean(np.array([r["err"] - r["device"] - r["refraction"] for r in rows]) ** 2, axis=0))
+    print("\ntrue error split by the twin's draws (rms over seeds, arcsec)")
+    print(f"{'':34s}{'east':>7s}{'north':>7s}{'azim.':>7s}")
+    for label, v in (("true error", rms("err")), ("calibration (true - nominal device)", rms("device")),
+                     ("refraction model error", rms("refraction")), ("left after both", left),
+                     ("stated random part (scatter, excess)", rms("random"))):
+        print(f"{label:37s}" + "".join(f"{x:7.3f}" for x in v))
+    print(f"\nsessions in {root}")
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
