@@ -11,8 +11,8 @@ with the nominal device (the calibration term is then the budget's ``device.*`` 
 standard deviation should be 1 within the chi distribution's 2-sigma band
 1 +- 2 / sqrt(2 (n - 1)). A second table splits the true errors (astronomic, arcsec, east /
 north / azimuth) into the shares the twin's recorded draws explain, through the same response
-the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device
-minus the nominal, as the session.json ``truth.device`` records it) and the refraction model
+the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device,
+as the session.json ``truth.device`` records it, minus the device the session was solved with) and the refraction model
 error (``truth.session_draws``), and what is left beside the random part the fixes' scatter gives.
 
 ``--keep DIR`` keeps the sessions (DIR/sNN) and reuses those already there, so the table can be
@@ -135,7 +135,7 @@ def main(argv=None) -> int:
     left = np.sqrt(np.mean(np.array([r["err"] - r["device"] - r["refraction"] for r in rows]) ** 2, axis=0))
     print("\ntrue error split by the twin's draws (rms over seeds, arcsec)")
     print(f"{'':34s}{'east':>7s}{'north':>7s}{'azim.':>7s}")
-    for label, v in (("true error", rms("err")), ("calibration (true - nominal device)", rms("device")),
+    for label, v in (("true error", rms("err")), ("calibration (true - solved-with dev.)", rms("device")),
                      ("refraction model error", rms("refraction")), ("left after both", left),
                      ("stated random part (scatter, excess)", rms("random"))):
         print(f"{label:37s}" + "".join(f"{x:7.3f}" for x in v))
