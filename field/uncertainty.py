@@ -193,9 +193,12 @@ def star_pixels(fixes, cell_px: float = 16.0) -> dict:
                 cell = per.setdefault(st["camera"], {}).setdefault(
                     (round(float(st["u"]) / cell_px), round(float(st["v"]) / cell_px)), [])
                 cell.append((float(st["u"]), float(st["v"])))
-    return {key: {cam: tuple(np.array(x) for x in zip(*[(*np.mean(c, axis=0), len(c)) for c in cells.values()]))
-                  for cam, cells in per.items()}
-            for key, per in pool.items() if per}
+    out = {}
+    for key, per in pool.items():
+        for cam, cells in per.items():
+            uvw = np.array([(*np.mean(c, axis=0), len(c)) for c in cells.values()])
+            out.setdefault(key, {})[cam] = (uvw[:, 0], uvw[:, 1], uvw[:, 2])
+    return out
 
 
 def _body_to_en(azimuth_deg: float) -> np.ndarray:
@@ -208,8 +211,9 @@ def _body_to_en(azimuth_deg: float) -> np.ndarray:
 def combined_response(syst: "Systematics", positions, pixels: dict | None, design_pinv) -> tuple:
     """(K, S, per_position, E): K (3, m) the derivative of the combined (d_E, d_N, d_A) arcsec by
     each shared source (:func:`position_response`), S (m, m) their covariance, per position
-    its R (3, m), and E (2 P, m) the derivative of the positions' (d_E, d_N) means. Each position p sees its own body rotation R_p (its stars), turned to east /
-    north by the azimuth A_p of X_B there; the least squares y_p = u + M_p b (design_pinv: its
+    its R (3, m), and E (2 P, m) the derivative of the positions' (d_E, d_N) means. Each
+    position p sees its own body rotation R_p (its stars), turned to east / north by the
+    azimuth A_p of X_B there; the least squares y_p = u + M_p b (design_pinv: its
     pseudo-inverse, rows u_E, u_N, b_rho, b_tau) takes what turns with the table into the bias
     and leaves the rest in u; with no design (one position, bias not estimated) u is the
     positions' mean. The azimuth is the mean of the positions' d_A."""
