@@ -698,7 +698,7 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
     keys = np.array([position_key(p) for p in tab.position])
     against = summary["scored_against"]
     ref = "the twin's truth" if against == "truth" else "the surveyed reference"
-    sigma = "band: each position's mean +- its 1-sigma as summary.json states it (combined.positions[].sigma)"
+    sigma = "band: each position's mean ± its 1-sigma as summary.json states it (combined.positions[].sigma)"
     comb = (summary.get("combined") or {}).get("signed") or {}
     stated = {position_key(q["angle_deg"]): q["sigma"] for q in (summary.get("combined") or {}).get("positions", [])
               if q.get("sigma")}
