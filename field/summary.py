@@ -253,7 +253,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     signed["corrected"] = {k: np.full(len(tab), np.nan) for k in signed["per_fix"]}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
-        attach_session_sigma(comb, session)
+        attach_session_sigma(comb, session, [(p, r.get("stars")) for r, p, ok in zip(used, tab.position, tab.ok) if ok])
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
              for a, b, c in zip(comb.corrected_lat_deg, comb.corrected_lon_deg, comb.corrected_az_deg)]
         g = np.array(g, float).reshape(-1, 3)
@@ -283,16 +283,18 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     return out, tab, {"per_fix": raw, "corrected": corrected, "signed": signed}
 
 
-def attach_session_sigma(comb, session: Session) -> None:
+def attach_session_sigma(comb, session: Session, fixes=()) -> None:
     """Give the combined estimate its 1-sigma (:mod:`field.uncertainty`) from the session's
-    systematics; without a readable device file the estimate stays without one."""
-    from field.uncertainty import session_systematics
+    systematics and the stars the solved ``fixes`` used ((plan angle, stars) pairs,
+    :func:`field.uncertainty.star_pixels`); without a readable device file the estimate stays
+    without one."""
+    from field.uncertainty import session_systematics, star_pixels
 
     try:
         syst = session_systematics(session)
     except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
         return
-    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+    comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0), star_pixels(fixes) or None)
 
 
 def measured_deflection(comb, session: Session) -> dict:
@@ -611,25 +613,26 @@ def robust_limits(values, keep=()) -> tuple[float, float]:
 
 
 def position_means(values, keys) -> dict:
-    """Each turntable position's mean of ``values`` and its sigma, the standard error of the mean
-    from the scatter of its fixes (std / sqrt(n), n - 1 in the std): {key: (mean, sem, n)}."""
+    """Each turntable position's mean of ``values`` and its number of finite values:
+    {key: (mean, n)}."""
     v = np.asarray(values, float)
     out = {}
     for key in dict.fromkeys(np.asarray(keys).tolist()):
         x = v[(np.asarray(keys) == key) & np.isfinite(v)]
-        sem = float(x.std(ddof=1) / math.sqrt(x.size)) if x.size > 1 else float("nan")
-        out[key] = (float(x.mean()) if x.size else float("nan"), sem, int(x.size))
+        out[key] = (float(x.mean()) if x.size else float("nan"), int(x.size))
     return out
 
 
 def signed_error_figure(sample, keys, panels, title: str):
     """A figure of signed per-fix errors over a session: one row per panel, the errors against
-    the sample number coloured by turntable position (``keys``), each position's mean with its
-    sigma (:func:`position_means`) drawn over its samples, an optional dashed line (e.g. the
+    the sample number coloured by turntable position (``keys``), each position's mean
+    (:func:`position_means`) drawn over its samples with a band of plus and minus the 1-sigma
+    the panel states for that mean (``sigma``: {key: sigma}, the summary's), an optional dashed line (e.g. the
     combined estimate), zero marked, and a histogram of the errors beside the series. The axis is
     :func:`robust_limits`'s: points beyond it are drawn as triangles on the axis edge and counted
     in the legend, which sits outside the data. ``panels``: list of dicts with ``values``,
-    ``ylabel`` (with its unit), ``unit``, ``title`` and optional ``line`` = (value, label).
+    ``ylabel`` (with its unit), ``unit``, ``title`` and optional ``line`` = (value, label) and
+    ``sigma`` (no band for a position it does not hold).
     Returns the matplotlib Figure (not saved)."""
     from matplotlib.figure import Figure
 
@@ -648,14 +651,15 @@ def signed_error_figure(sample, keys, panels, title: str):
             m = (keys == key) & np.isfinite(y)
             inside = m & (y >= lo) & (y <= hi)
             ax.plot(sample[inside], y[inside], ".", ms=3, color=colour, label=f"turntable {key:g} deg")
-            mean, sem, n = means[key]
+            mean, n = means[key]
+            sig = (p.get("sigma") or {}).get(key, math.nan)
             if n:
                 xs = (sample[m].min(), sample[m].max())
                 ax.plot(xs, (mean, mean), "-", color=colour, lw=2.2)
-                if np.isfinite(sem):
-                    ax.fill_between(xs, mean - sem, mean + sem, color=colour, alpha=0.25, lw=0)
-                ax.plot([], [], "-", color=colour, lw=2.2,
-                        label=f"  mean {mean:+.2f} ± {sem:.2f} {p['unit']} (SEM, n={n})")
+                if np.isfinite(sig):
+                    ax.fill_between(xs, mean - sig, mean + sig, color=colour, alpha=0.25, lw=0)
+                band = f" ± {sig:.2f}" if np.isfinite(sig) else ""
+                ax.plot([], [], "-", color=colour, lw=2.2, label=f"  mean {mean:+.2f}{band} {p['unit']} (n={n})")
         low, high = np.isfinite(y) & (y < lo), np.isfinite(y) & (y > hi)
         edge = 0.015 * (hi - lo)
         ax.plot(sample[low], np.full(int(low.sum()), lo + edge), "v", color="crimson", ms=6)
@@ -694,8 +698,13 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
     keys = np.array([position_key(p) for p in tab.position])
     against = summary["scored_against"]
     ref = "the twin's truth" if against == "truth" else "the surveyed reference"
-    sigma = "sigma: standard error of each position's mean from the scatter of its fixes"
+    sigma = "band: each position's mean ± its 1-sigma as summary.json states it (combined.positions[].sigma)"
     comb = (summary.get("combined") or {}).get("signed") or {}
+    stated = {position_key(q["angle_deg"]): q["sigma"] for q in (summary.get("combined") or {}).get("positions", [])
+              if q.get("sigma")}
+
+    def sigmas(name):
+        return {k: v[name] for k, v in stated.items()}
     az_line = (summary.get("combined") or {}).get("errors", {}).get("geodetic_azimuth0_signed_arcsec")
 
     def with_line(key, unit):
@@ -704,12 +713,13 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
 
     pos = [{"values": signed["per_fix"][k], "unit": "m", "ylabel": f"{name} error (m)",
             "title": f"{name} error of each fix as solved (geodetic, solved minus {ref})",
-            "line": with_line(k, "m")}
-           for k, name in (("north_m", "north"), ("east_m", "east"))]
+            "line": with_line(k, "m"), "sigma": sigmas(sig)}
+           for k, name, sig in (("north_m", "north", "lat_m"), ("east_m", "east", "lon_m"))]
     az = [{"values": signed["per_fix"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
-           "title": f"azimuth error of each fix as solved (geodetic, solved minus {ref})"},
+           "title": f"azimuth error of each fix as solved (geodetic, solved minus {ref})",
+           "sigma": sigmas("azimuth_arcsec")},
           {"values": signed["corrected"]["azimuth_arcsec"], "unit": "arcsec", "ylabel": "azimuth error (arcsec)",
-           "title": "the same with the inclinometer bias removed",
+           "title": "the same with the inclinometer bias removed", "sigma": sigmas("azimuth_arcsec"),
            "line": None if az_line is None else (az_line, f"combined estimate (X_B at turntable 0) {az_line:+.2f}\"")}]
     return {FIG9: signed_error_figure(tab.sample, keys, pos,
                                       f"Field session: signed position error (eq. 13 by component) against {ref}\n{sigma}"),
@@ -779,6 +789,7 @@ class RunningStats:
         self.pos: list[float] = []
         self.az: list[float] = []
         self._astro: list[tuple] = []
+        self._stars: list[tuple] = []  # (plan angle, the fix's stars): field.uncertainty.star_pixels
         self.combined: dict | None = None
         self.device_errors: Counter = Counter()
         self.device_last_error: dict[str, str] = {}
@@ -807,6 +818,7 @@ class RunningStats:
             self.pos.append(row["position_m"])
             self.az.append(row["azimuth_arcsec"])
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
+            self._stars.append((self._astro[-1][3], fix.stars))
             if self.solved % self.combine_every == 0:
                 self._combine()
                 sig = (self.combined or {}).get("sigma")
@@ -823,7 +835,10 @@ class RunningStats:
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
         if self.systematics is not None:
-            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0))
+            from field.uncertainty import star_pixels
+
+            comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0),
+                              star_pixels(self._stars) or None)
         err = self.scorer.combined(comb)
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
