@@ -100,7 +100,10 @@ def test_hil_solve_through_a_scheduler_and_on_two_workers(nights, cluster, one_p
         res = runner.invoke(app, ["solve", *map(str, folders), "--json", *extra])
         assert res.exit_code == 0, res.output
         lines = [json.loads(t) for t in res.stdout.splitlines() if t.startswith("{")]
-        assert [r.pop("session") for r in lines] == [str(folders[i]) for i, _ in expected]
+        if len(folders) > 1:  # one session: its records are those of `hil solve` of that session alone
+            assert [r.pop("session") for r in lines] == [str(folders[i]) for i, _ in expected]
+        else:
+            assert not any("session" in r for r in lines)
         assert [_text(r) for r in lines] == [t for _, t in expected]
 
 
