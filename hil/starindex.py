@@ -98,19 +98,22 @@ class StarIndex:
         unit vectors) of the directions ``x`` (M,3) in the index frame, for certain; True where
         one may. Space is cut into cubes of side >= chord, so a star within ``chord`` of a
         direction lies in the direction's cube or one of its 26 neighbours. The cubes next to a
-        star are marked in a table of 2^22 flags addressed by the cube's number modulo 2^22
-        (made once per cube size; two cubes may share a flag, which only lets a few more
-        directions through); a direction whose cube's flag is clear has no star near it. A k-d tree query
-        of the others alone gives what a query of all would."""
+        star are marked in a table of 2^26 flags (8 MB of bits) addressed by the cube's number
+        modulo 2^26 (made once per cube size; two cubes may share a flag, which only lets a few
+        more directions through: at the lost-in-space screening's cube size ~1 % of the flags are
+        set, so ~1.5 % of random directions are queried); a direction whose cube's flag is clear
+        has no star near it. A k-d tree query of the others alone gives what a query of all would."""
         side = _CELL_BASE * 2.0 ** max(0, math.ceil(math.log2(max(chord * 1.01 / _CELL_BASE, 1.0))))
         bits = self._cells.get(side)
         if bits is None:
             ijk = _cell_index(self.vectors, side)
             near = _cell_key((ijk[:, None, :] + _NEIGHBOURS_27[None]).reshape(-1, 3), side) & _CELL_MASK
-            bits = self._cells[side] = np.zeros(_CELL_BITS, bool)
-            bits[near] = True
+            bits = self._cells[side] = np.zeros(_CELL_BITS // 8, np.uint8)
+            for b in range(8):  # one bit at a time: repeated bytes in one assignment all set it
+                sel = near[(near & 7) == b] >> 3
+                bits[sel] |= np.uint8(1 << b)
         key = _cell_key(_cell_index(np.asarray(x, float).reshape(-1, 3), side), side) & _CELL_MASK
-        return bits[key]
+        return ((bits[key >> 3] >> (key & 7).astype(np.uint8)) & 1).astype(bool)
 
     def pairs_between(self, lo_rad: float, hi_rad: float) -> tuple[np.ndarray, np.ndarray]:
         """(pair_i, pair_j) of the pairs whose index separation lies in [lo_rad, hi_rad]."""
@@ -141,7 +144,7 @@ class StarIndex:
 # ---------------------------------------------------------------------------------------- build
 _CELL_BASE = 1e-4
 """Smallest cube side (unit-vector units, ~21") of :meth:`StarIndex.maybe_near`; sides double."""
-_CELL_BITS = 1 << 22
+_CELL_BITS = 1 << 26
 _CELL_MASK = _CELL_BITS - 1
 _NEIGHBOURS_27 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
 

@@ -279,7 +279,8 @@ def test_index_cube_screen_never_misses_a_star(sky):
     """StarIndex.maybe_near flags every direction that has an index star within the chord
     (no false negatives, the property the k-d tree pre-screen relies on) for chords from 5" to
     2 deg, on 4000 random directions and 4000 within 1.5 chords of a star, cube corners included;
-    and it lets through few empty directions at the lost-in-space gate size (~260")."""
+    and it lets through few empty directions at the lost-in-space gate size (~260") and at the
+    screening's (~60")."""
     _, index, _ = sky
     rng = np.random.default_rng(17)
     for arcsec in (5.0, 60.0, 260.0, 900.0, 7200.0):
@@ -293,6 +294,11 @@ def test_index_cube_screen_never_misses_a_star(sky):
         assert not np.any(near & ~maybe), arcsec
         if arcsec == 260.0:
             assert np.mean(maybe[:4000]) < 0.3
+        if arcsec == 60.0:
+            # the screening's own size (cubes of 82"): 27 cubes per star flag ~0.8 % of the sky
+            # and shared flags (~0.9 % of 2^26 set) as much again: a few % pass, not the 14 % a
+            # table of 2^22 flags let through
+            assert np.mean(maybe[:4000]) < 0.05
             assert near[4000:].sum() > 1000  # the planted ones do test the screen
 
 
