@@ -299,10 +299,11 @@ def _gates(obs: _Obs, p: np.ndarray, sigma: float, gate2: float, area_gate2: Opt
     is the Gaussian-weighted area ``int exp(-t^T S^-1 t / 2) dA = 2 pi sqrt(det S)``, the
     posterior weight of a chance star relative to a perfectly placed one (used with a prior)."""
     s = np.einsum("kiu,uv,kjv->kij", obs.A, p, obs.A) + sigma * sigma * np.eye(2)
-    det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
-    sinv = np.stack([np.stack([s[:, 1, 1], -s[:, 0, 1]], -1), np.stack([-s[:, 1, 0], s[:, 0, 0]], -1)], 1)
-    sinv /= det[:, None, None]
-    tr = s[:, 0, 0] + s[:, 1, 1]
+    s00, s01, s10, s11 = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+    det = s00 * s11 - s01 * s10
+    sinv = np.empty_like(s)
+    sinv[:, 0, 0], sinv[:, 0, 1], sinv[:, 1, 0], sinv[:, 1, 1] = s11 / det, -s01 / det, -s10 / det, s00 / det
+    tr = s00 + s11
     lam = 0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
     a2 = gate2 if area_gate2 is None else area_gate2
     return s, sinv, math.pi * a2 * np.sqrt(det), np.sqrt(gate2 * lam)
