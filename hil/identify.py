@@ -425,7 +425,9 @@ def _gated_candidates(obs: _Obs, sky: _Sky, rot: np.ndarray, ks: np.ndarray, sin
     stars the one of least d2 + ((m_obs - m_cat) / MAG_SIGMA)^2 is chosen (close doubles).
     """
     h, n = rot.shape[0], ks.size
-    pred = np.einsum("hij,ni->hnj", rot, obs.b[ks]).reshape(-1, 3)       # R^T b, reference frame
+    # R^T b, reference frame (matmul, 7x faster than einsum for the ~1000 hypotheses of a pair;
+    # it can differ in the last bit, which only moves the k-d tree's query points by 1e-16)
+    pred = (obs.b[ks] @ rot).reshape(-1, 3)
     cand = sky.neighbours(pred, radius, k)                                # (h*n, k), nearest first
     pos = np.full(h * n, -1)
     d2b = np.full(h * n, np.inf)
