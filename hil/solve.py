@@ -272,8 +272,9 @@ class Solver:
         """Eqs. 8-10 on the identified pairs: (R, used mask, residuals, b, sigma), or the reason
         (a string) when fewer than two stars agree with the fit within ``outlier_sigma``."""
         cam_i, obs_i, cat_i = ident.cameras, ident.obs, ident.catalog
-        b = np.array([obs_level[c][k] for c, k in zip(cam_i, obs_i)])
-        sig = np.array([obs_sigma[c][k] for c, k in zip(cam_i, obs_i)])
+        start = np.cumsum([0] + [len(v) for v in obs_level[:-1]])  # camera c's stars from start[c]
+        b = np.concatenate(obs_level)[start[cam_i] + obs_i]
+        sig = np.concatenate(obs_sigma)[start[cam_i] + obs_i]
         keep = ~self.blended[cat_i]  # a close pair merges into one biased centroid
         if keep.sum() < 3:
             keep[:] = True
