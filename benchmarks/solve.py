@@ -9,7 +9,11 @@ Run ``.venv/bin/python benchmarks/solve.py [--n 30]``; prints a plain table (see
    rate and tracking from a rough prior, one process pinned to one core, each ``--repeat``
    times; a sample's time is the fastest of its repeats (the machine is shared: the minimum is
    the figure least disturbed by other work). Times are wall times (``time.perf_counter``) in
-   ms; the per-stage medians are the solver's own ``Fix.timings_ms`` of that fastest run.
+   ms; the per-stage medians are the solver's own ``Fix.timings_ms`` of that fastest run
+   ("other" is the rest of the total: input checks, level-frame rays, covariance, the record's
+   fields), each also as a multiple of the floor below. The process CPU time of a solve
+   (``time.process_time``, the fastest of its repeats) is printed beside: on a shared machine
+   it counts only this process's work.
    "correct" means the fix is within 60" of the truth in latitude, longitude x cos(latitude)
    and azimuth (the solver's error is ~1", a wrong identification is degrees off); the median
    errors of the correct fixes are printed beside it.
@@ -55,6 +59,7 @@ OUR_TOL_ARCSEC = 60.0
 CENTRE_TOL_DEG = 0.1
 TARGET_TRACK_MS = 5.0   # issue 17: tracking median <= 5 ms for three frames
 TARGET_LIS_MS = 15.0    # issue 17: lost-in-space median <= 15 ms
+STAGES = ("centroids", "apparent", "identify", "wahba")  # the solver's Fix.timings_ms stages
 
 
 # ----------------------------------------------------------------------------- set-up
@@ -181,7 +186,7 @@ def bench_ours(solver, samples, rng, repeat: int = 3) -> dict:
     first = samples[0]
     solver.solve(first["frames"], first["scene"].utc, first["scene"].tilt_deg, first["scene"].met)  # warm-up
     modes = ("lost-in-space", "tracking", "tracking, rough prior")
-    acc = {m: {"wall": [], "stages": {}, "ok": 0, "correct": 0, "modes": [], "err": []} for m in modes}
+    acc = {m: {"wall": [], "cpu": [], "stages": {}, "ok": 0, "correct": 0, "modes": [], "err": []} for m in modes}
     for s in samples:
         sc = s["scene"]
         # per sample, in the order a session meets them: lost-in-space at a new time (cold
@@ -194,22 +199,27 @@ def bench_ours(solver, samples, rng, repeat: int = 3) -> dict:
             d *= size / np.linalg.norm(d)
             priors[mode] = Prior(sc.lat_deg + d[0], sc.lon_deg + d[1] / math.cos(math.radians(sc.lat_deg)),
                                  sc.azimuth_deg + d[2], sigma_deg=0.01 if mode == "tracking" else TRACK_OFFSET_DEG)
-        best = {}
+        best, best_cpu = {}, {}
         for _ in range(repeat):
             for mode in modes:
                 if mode == "lost-in-space":
                     _new_time(solver)
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 fix = solver.solve(s["frames"], sc.utc, sc.tilt_deg, sc.met, prior=priors.get(mode),
                                    height_m=sc.height_m)
-                wall = 1e3 * (time.perf_counter() - t0)
+                wall, cpu = 1e3 * (time.perf_counter() - t0), 1e3 * (time.process_time() - c0)
                 if mode not in best or wall < best[mode][0]:
                     best[mode] = (wall, fix)
+                best_cpu[mode] = min(best_cpu.get(mode, math.inf), cpu)
         for mode, (wall, fix) in best.items():
             a = acc[mode]
             a["wall"].append(wall)
+            a["cpu"].append(best_cpu[mode])
             for k, v in fix.timings_ms.items():
                 a["stages"].setdefault(k, []).append(v)
+            if "total" in fix.timings_ms:  # the rest: input checks, rays, covariance, record fields
+                a["stages"].setdefault("other", []).append(
+                    fix.timings_ms["total"] - sum(fix.timings_ms.get(k, 0.0) for k in STAGES))
             if fix.ok:
                 a["ok"] += 1
                 a["modes"].append(fix.mode)
@@ -222,7 +232,7 @@ def bench_ours(solver, samples, rng, repeat: int = 3) -> dict:
     out = {}
     for mode, a in acc.items():
         expected = "tracking" if mode.startswith("tracking") else mode
-        out[mode] = {"wall": a["wall"], "stages": a["stages"], "ok": a["ok"], "correct": a["correct"],
+        out[mode] = {"wall": a["wall"], "cpu": a["cpu"], "stages": a["stages"], "ok": a["ok"], "correct": a["correct"],
                      "n": len(samples), "fallback": sum(m != expected for m in a["modes"]),
                      "err": np.array(a["err"]).reshape(-1, 3)}
     return out
@@ -390,6 +400,12 @@ def bench_cedar(samples, device, gen_timeout: float) -> dict:
 
 
 # ----------------------------------------------------------------------------- table
+def stage_medians(stages: dict) -> dict:
+    """Median ms of each solver stage (``Fix.timings_ms``), of the rest of the solve ("other")
+    and of the total."""
+    return {k: med(stages.get(k, [])) for k in STAGES + ("other", "total")}
+
+
 def row(name, value, target=""):
     print(f"  {name:<46} {value:<34} {target}")
 
@@ -406,10 +422,10 @@ def print_table(info, cat, ours, cent, t3, ce):
         w = r["wall"]
         row(f"{mode}: median / p95 frames->fix", f"{med(w):8.2f} / {p95(w):8.2f}",
             "" if target is None else f"target <= {target:.0f} ms (median {'met' if med(w) <= target else 'NOT met'})")
-        st = "  ".join(f"{k} {med(r['stages'].get(k, [])):.2f}" for k in ("centroids", "apparent", "identify", "wahba", "total"))
-        row(f"{mode}: stage medians", st)
-        row(f"{mode}: / floor",
-            "  ".join(f"{k} {med(r['stages'].get(k, [])) / floor:.1f}" for k in ("centroids", "identify", "total")))
+        row(f"{mode}: CPU time (process) median / p95", f"{med(r['cpu']):8.2f} / {p95(r['cpu']):8.2f}")
+        stages = stage_medians(r["stages"])
+        row(f"{mode}: stage medians", "  ".join(f"{k} {v:.2f}" for k, v in stages.items()))
+        row(f"{mode}: / floor", "  ".join(f"{k} {v / floor:.1f}" for k, v in stages.items()))
         extra = f" ({r['fallback']} fell back to lost-in-space)" if mode.startswith("tracking") and r["fallback"] else ""
         row(f"{mode}: solved / correct (<{OUR_TOL_ARCSEC:.0f}\")", f"{r['ok']}/{r['n']} / {r['correct']}/{r['n']}{extra}")
         if len(r["err"]):
@@ -496,7 +512,8 @@ def main(argv=None) -> int:
     load = ""
     if load0 is not None:
         load1 = os.getloadavg()
-        load = f"; load average (1 min) {load0[0]:.2f} at start, {load1[0]:.2f} at end"
+        load = (f"; load average (1/5/15 min) {'/'.join(f'{x:.2f}' for x in load0)} at start, "
+                f"{'/'.join(f'{x:.2f}' for x in load1)} at end")
     info = (f"{args.n} scenes (seed {args.seed}), {pin}, {os.cpu_count()} CPUs, fastest of {args.repeat} runs; "
             f"stars rendered per sample median {med(stars):.0f} (min {min(stars)}); Solver() set-up {init_s:.2f} s{load}")
     print_table(info, cat, ours, cent, t3, ce)
