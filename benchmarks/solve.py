@@ -29,6 +29,9 @@ Run ``.venv/bin/python benchmarks/solve.py [--n 30]``; prints a plain table (see
 4. Catalogue parse (no cache) / load (cached), identification index build (no cache) / load.
 
 Pattern databases are cached in ``.cache/bench-db`` of the project (generated on first run).
+``--code DIR`` imports ``hil`` from DIR (e.g. ``git archive <commit> hil | tar -x -C DIR``)
+instead of the installed project: run it and the current code one after the other, alternating
+(A B A B), for a before/after pair on the same machine state.
 """
 
 from __future__ import annotations
@@ -479,7 +482,12 @@ def main(argv=None) -> int:
     ap.add_argument("--db-timeout", type=float, default=1800.0, help="cedar database generation limit (s)")
     ap.add_argument("--repeat", type=int, default=3, help="timed runs of each solve and extraction; the fastest counts")
     ap.add_argument("--cpu", type=int, default=0, help="the CPU to pin the process to (default 0)")
+    ap.add_argument("--code", help="import hil from this folder (another commit's files, for a before/after pair)")
     args = ap.parse_args(argv)
+    if args.code:
+        from centroid import use_code  # benchmarks/centroid.py: the same import switch
+
+        use_code(args.code)
     if args.n < 1:
         ap.error(f"--n must be >= 1, got {args.n}")
     if args.repeat < 1:
@@ -515,7 +523,8 @@ def main(argv=None) -> int:
         load = (f"; load average (1/5/15 min) {'/'.join(f'{x:.2f}' for x in load0)} at start, "
                 f"{'/'.join(f'{x:.2f}' for x in load1)} at end")
     info = (f"{args.n} scenes (seed {args.seed}), {pin}, {os.cpu_count()} CPUs, fastest of {args.repeat} runs; "
-            f"stars rendered per sample median {med(stars):.0f} (min {min(stars)}); Solver() set-up {init_s:.2f} s{load}")
+            f"stars rendered per sample median {med(stars):.0f} (min {min(stars)}); Solver() set-up {init_s:.2f} s{load}; "
+            f"hil from {'--code ' + args.code if args.code else 'the project'}")
     print_table(info, cat, ours, cent, t3, ce)
     return 0
 
