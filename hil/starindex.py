@@ -98,10 +98,10 @@ class StarIndex:
         unit vectors) of the directions ``x`` (M,3) in the index frame, for certain; True where
         one may. Space is cut into cubes of side >= chord, so a star within ``chord`` of a
         direction lies in the direction's cube or one of its 26 neighbours. The cubes next to a
-        star are marked in a table of 2^26 flags (8 MB of bits) addressed by the cube's number
-        modulo 2^26 (made once per cube size; two cubes may share a flag, which only lets a few
-        more directions through: at the lost-in-space screening's cube size ~1 % of the flags are
-        set, so ~1.5 % of random directions are queried); a direction whose cube's flag is clear
+        star are marked in a table of 2^25 one-bit flags (4 MB) addressed by the cube's number
+        modulo 2^25 (made once per cube size; two cubes may share a flag, which only lets a few
+        more directions through: at the lost-in-space screening's cube size ~1.8 % of the flags
+        are set, so ~2 % of random directions are queried); a direction whose cube's flag is clear
         has no star near it. A k-d tree query of the others alone gives what a query of all would."""
         side = _CELL_BASE * 2.0 ** max(0, math.ceil(math.log2(max(chord * 1.01 / _CELL_BASE, 1.0))))
         bits = self._cells.get(side)
@@ -144,7 +144,7 @@ class StarIndex:
 # ---------------------------------------------------------------------------------------- build
 _CELL_BASE = 1e-4
 """Smallest cube side (unit-vector units, ~21") of :meth:`StarIndex.maybe_near`; sides double."""
-_CELL_BITS = 1 << 26
+_CELL_BITS = 1 << 25
 _CELL_MASK = _CELL_BITS - 1
 _NEIGHBOURS_27 = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)])
 

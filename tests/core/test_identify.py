@@ -295,9 +295,9 @@ def test_index_cube_screen_never_misses_a_star(sky):
         if arcsec == 260.0:
             assert np.mean(maybe[:4000]) < 0.3
         if arcsec == 60.0:
-            # the screening's own size (cubes of 82"): 27 cubes per star flag ~0.8 % of the sky
-            # and shared flags (~0.9 % of 2^26 set) as much again: a few % pass, not the 14 % a
-            # table of 2^22 flags let through
+            # the screening's own size (cubes of 82"): the 27 cubes next to each of the 23 000
+            # stars set ~630 000 / 2^25 = 1.9 % of the flags, and a random direction passes when
+            # its cube's flag is set: ~2 %, not the 14 % a table of 2^22 flags let through
             assert np.mean(maybe[:4000]) < 0.05
             assert near[4000:].sum() > 1000  # the planted ones do test the screen
 
