@@ -193,7 +193,7 @@ def _unit_rows(v: np.ndarray, what: str) -> np.ndarray:
         raise IdentifyError(f"{what} must be an (n,3) array of unit vectors, got shape {v.shape}")
     if not v.shape[0]:
         return v
-    n2 = np.einsum("ij,ij->i", v, v)
+    n2 = _squared_norms(v)
     lo, hi = float(n2.min()), float(n2.max())
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise IdentifyError(f"{what} holds non-finite values")
@@ -201,7 +201,13 @@ def _unit_rows(v: np.ndarray, what: str) -> np.ndarray:
         raise IdentifyError(f"{what} must be unit vectors (squared norms range {lo:.6g}..{hi:.6g})")
     if lo > 1.0 - 1e-12 and hi < 1.0 + 1e-12:
         return v
-    return v / np.sqrt(n2)[:, None]
+    return v / np.sqrt(np.einsum("ij,ij->i", v, v))[:, None]
+
+
+def _squared_norms(v: np.ndarray) -> np.ndarray:
+    """Squared norms of the rows of v (n,3), for checks and bounds: three columns (3x faster than
+    ``einsum`` on the catalogue's 23 000 rows; may differ from it in the last bit)."""
+    return v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2]
 
 
 def _tangent_bases(b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -293,10 +299,11 @@ def _gates(obs: _Obs, p: np.ndarray, sigma: float, gate2: float, area_gate2: Opt
     is the Gaussian-weighted area ``int exp(-t^T S^-1 t / 2) dA = 2 pi sqrt(det S)``, the
     posterior weight of a chance star relative to a perfectly placed one (used with a prior)."""
     s = np.einsum("kiu,uv,kjv->kij", obs.A, p, obs.A) + sigma * sigma * np.eye(2)
-    det = s[:, 0, 0] * s[:, 1, 1] - s[:, 0, 1] * s[:, 1, 0]
-    sinv = np.stack([np.stack([s[:, 1, 1], -s[:, 0, 1]], -1), np.stack([-s[:, 1, 0], s[:, 0, 0]], -1)], 1)
-    sinv /= det[:, None, None]
-    tr = s[:, 0, 0] + s[:, 1, 1]
+    s00, s01, s10, s11 = s[:, 0, 0], s[:, 0, 1], s[:, 1, 0], s[:, 1, 1]
+    det = s00 * s11 - s01 * s10
+    sinv = np.empty_like(s)
+    sinv[:, 0, 0], sinv[:, 0, 1], sinv[:, 1, 0], sinv[:, 1, 1] = s11 / det, -s01 / det, -s10 / det, s00 / det
+    tr = s00 + s11
     lam = 0.5 * tr + np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
     a2 = gate2 if area_gate2 is None else area_gate2
     return s, sinv, math.pi * a2 * np.sqrt(det), np.sqrt(gate2 * lam)
@@ -335,8 +342,8 @@ class _Sky:
         ref = _unit_rows(ref, "ref_vectors")
         step = max(1, ref.shape[0] // 1000)
         q = svd_rotation(ref[::step], index.vectors[::step])
-        d = index.vectors @ q.T - ref
-        chord = math.sqrt(float(np.max(np.einsum("ij,ij->i", d, d))))
+        d = index.vectors @ np.ascontiguousarray(q.T) - ref  # a C-order operand: the BLAS path
+        chord = math.sqrt(float(np.max(_squared_norms(d))))
         slack = 2.0 * math.asin(min(1.0, 0.5 * chord))
         if slack <= _MAX_TREE_SLACK:
             return cls(ref, index.rows, index.mags, index.tree, q, slack, index)
@@ -418,7 +425,9 @@ def _gated_candidates(obs: _Obs, sky: _Sky, rot: np.ndarray, ks: np.ndarray, sin
     stars the one of least d2 + ((m_obs - m_cat) / MAG_SIGMA)^2 is chosen (close doubles).
     """
     h, n = rot.shape[0], ks.size
-    pred = np.einsum("hij,ni->hnj", rot, obs.b[ks]).reshape(-1, 3)       # R^T b, reference frame
+    # R^T b, reference frame (matmul, 7x faster than einsum for the ~1000 hypotheses of a pair;
+    # it can differ in the last bit, which only moves the k-d tree's query points by 1e-16)
+    pred = (obs.b[ks] @ rot).reshape(-1, 3)
     cand = sky.neighbours(pred, radius, k)                                # (h*n, k), nearest first
     pos = np.full(h * n, -1)
     d2b = np.full(h * n, np.inf)
@@ -785,7 +794,7 @@ def _tracking_sky(ref: np.ndarray, mags, obs: _Obs, pred: np.ndarray, margin: fl
         m /= np.linalg.norm(m)
         centres.append(m)
         cosr.append(math.cos(min(float(np.max(_angle(p, m[None]))) + margin, math.pi)))
-    dots = ref @ np.array(centres).T
+    dots = ref @ np.ascontiguousarray(np.array(centres).T)  # a C-order operand: the BLAS path
     near = dots[:, 0] >= cosr[0]
     for j in range(1, len(centres)):
         near |= dots[:, j] >= cosr[j]
