@@ -5,7 +5,7 @@ real time.
 
 0. The calibration night (``field.calibration_night.calibrate_field_head``, seed 1, 80
    samples on the pillar): capture and fit wall time, and the turn about Z_B left.
-1. As fast as possible: ``field.runner.run_twin_session`` with the defaults (the paper's field
+1. As fast as possible: ``field.twin.run_twin_session`` with the defaults (the paper's field
    world, seed 1, four-position plan, recording on, frames every 10th sample), solved with that
    calibration as ``make demo`` does. The wall time of the whole call (target <= 120 s for 1000
    samples, scaled to ``--samples``: the figure tests/field/test_field_recording.py used to assert),
@@ -35,7 +35,8 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from field.calibration_night import calibrate_field_head  # noqa: E402
-from field.runner import RunConfig, run_twin_session  # noqa: E402
+from field.runner import RunConfig  # noqa: E402
+from field.twin import run_twin_session  # noqa: E402
 
 
 def row(name: str, value: str, target: str = "") -> None:

@@ -55,7 +55,8 @@ def main(argv=None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         folder = args.session
         if folder is None:
-            from field.runner import RunConfig, run_twin_session
+            from field.runner import RunConfig
+            from field.twin import run_twin_session
 
             folder = Path(tmp) / "night"
             run_twin_session(folder, seed=1, config=RunConfig(samples=args.samples, recording=False))

@@ -3,7 +3,7 @@
 ``.venv/bin/python benchmarks/storage.py [--samples 200] [--full-every 100] [--seed 1] [--keep DIR]``
 
 For each policy (``full``, ``stamps``, ``none``; docs/formats.md "Frame retention") one twin
-session (``field.runner.run_twin_session``: the paper's field world, four-position plan, no
+session (``field.twin.run_twin_session``: the paper's field world, four-position plan, no
 recording) of ``--samples`` samples is recorded, then re-solved with ``hil.resolve.solve_session``
 (what ``hil solve`` and ``hil field replay`` run). Printed per policy:
 

@@ -1,7 +1,9 @@
 """The field runner: the paper's field experiment (section 5) as a command.
 
-* :mod:`field.runner`: the live loop (schedule, sample, solve, write, log) and the twin of the
-  paper's field world (:func:`field.runner.field_twin`);
+* :mod:`field.runner`: the live loop (schedule, sample, solve, write, log), on real hardware
+  or the twin;
+* :mod:`field.twin`: the twin of the paper's field world at any site and deflection
+  (:func:`field.twin.field_twin`) and a session from it;
 * :mod:`field.plans`: single / reversal / four-position plans and the combined estimate in
   which the inclinometer bias cancels;
 * :mod:`field.recording`: the Rerun recording (``session.rrd``);

@@ -28,7 +28,7 @@ mounts, so it goes one for one into the calibrated turn about Z_B, and from ther
 field azimuth.
 
 What is the same as the field world: the head (nominal device; true device with its
-calibration errors and the paper-sized inclinometer bias of :func:`field.runner.field_twin`)
+calibration errors and the paper-sized inclinometer bias of :func:`field.twin.field_twin`)
 and the budget. What is not: the site, the time, and the night's draws (noise, refraction-model
 error, weather, platform drift, wander and vibration), none of them switched off. The head
 sits on the pillar's turntable (``seated``: Z_B along the table axis, the body frame
@@ -92,7 +92,7 @@ class CalibrationNight:
 def pillar_twin(seed: int = 1, *, device=None, budget=None, bias="paper", clock: str = "fast", **twin_options):
     """The twin of the calibration night (module docstring) for the head of
     ``field_twin(seed, device=device, budget=budget, bias=bias)``."""
-    from field.runner import field_twin
+    from field.twin import field_twin
 
     head = field_twin(seed, device=device, budget=budget, bias=bias)
     return calibration_twin(head.nominal, head.true_device, seed=seed + NIGHT_SEED_OFFSET,

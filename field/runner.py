@@ -34,11 +34,8 @@ first sample the output folder is checked to be writable and to have room for th
 (:func:`check_output`); during the run the writer stops the session, with everything so far
 intact, when free space falls below a reserve.
 
-The paper's field world. :func:`field_twin` builds the default twin: the Changchun site,
-1000 samples at 1 s, the budget's Table 1 errors, the deflection-data error at the budget's
-mean, and a fixed inclinometer bias chosen so that the world's total fixed error, with the
-twin's own calibration errors (:func:`calibration.model.calibration_tilt_arcsec`) included, is the paper's second
-field result (163.0 m, 3.5"; :func:`paper_field_bias_arcsec`).
+The digital twin. :mod:`field.twin` builds the paper's field world and runs a session from it
+through :func:`run_session`; this module runs on real hardware and imports no :mod:`mocks`.
 """
 
 from __future__ import annotations
@@ -73,87 +70,14 @@ from hil.score import Scorer
 from field.summary import lateness_stats, lost_reason
 from hil.solve import Fix, Solver
 from hil.stamps import DEFAULT_POLICY, FULL_EVERY, POLICIES, encode_stamps
-from calibration.model import calibration_tilt_arcsec
 
 FIXES = "fixes.jsonl"
 TWIN_DEVICE = "twin_device.toml"  # the twin's head, when not the nominal one (for --resume)
 TWIN_BUDGET = "twin_budget.toml"  # the twin's error budget, when not Table 1 (for --resume)
 
-#: The paper's second field run (section 5, after fine levelling): mean position error (m) and
-#: mean azimuth error (arcsec). The first run gave 193.4 m and 8.1".
-PAPER_FIELD_RESULT = {"position_m": 163.0, "azimuth_arcsec": 3.5}
-
 
 class FieldRunError(HilError):
     """The session cannot start (no room on disk, bad settings) or had to stop."""
-
-
-# ---------------------------------------------------------------------- the paper's world
-def paper_field_bias_arcsec(twin, result: dict | None = None) -> tuple[float, float]:
-    """The residual inclinometer bias (rho, tau) arcsec that gives ``twin``'s world the paper's
-    total fixed error (default :data:`PAPER_FIELD_RESULT`).
-
-    A fixed vertical error of D arcsec is D * m_per_arcsec metres (eq. 13 at the site); its
-    east-west part D_E turns the azimuth by D_E tan(phi) (eq. 12's form). The geodetic total
-    is ``D = d + c - e``: the inclinometer bias d and the calibration's bias equivalent c
-    (:func:`calibration.model.calibration_tilt_arcsec`), both rotated from body to east/north by the azimuth of
-    X_B at turntable 0, minus the deflection-data error e = (eta, xi) (eqs. 11-12). The
-    calibration's azimuth turn dA adds to D_E tan(phi); D_E is chosen so the total is
-    +-``azimuth_arcsec`` (the sign of dA), D_N > 0 makes |D| the position error."""
-    from hil.metrics import position_error_m
-
-    result = result or PAPER_FIELD_RESULT
-    site = twin.world.site
-    per_arcsec = float(position_error_m(site.lat_deg, site.lon_deg, site.lat_deg + 1.0 / 3600.0, site.lon_deg,
-                                        site.height_m))
-    total = result["position_m"] / per_arcsec
-    c_rho, c_tau, d_az = calibration_tilt_arcsec(twin.nominal, twin.true_device)
-    tan_phi = math.tan(math.radians(site.lat_deg))
-    sign = -1.0 if d_az < 0 else 1.0
-    d_e = (sign * result["azimuth_arcsec"] - d_az) / tan_phi
-    if abs(d_e) > total:
-        raise FieldRunError(f"the calibration's azimuth error ({d_az:.2f}\") cannot give the paper's field result")
-    d_n = math.sqrt(total * total - d_e * d_e)
-    e_xi, e_eta = twin.draws.deflection_error_arcsec
-    a0 = math.radians(twin.world.reference_azimuth()["azimuth_deg"])
-    east, north = d_e + e_eta, d_n + e_xi            # what bias + calibration must add, E and N
-    rho = east * math.sin(a0) + north * math.cos(a0)  # body (rho, tau) = M(A0)^T (E, N)
-    tau = -east * math.cos(a0) + north * math.sin(a0)
-    return rho - c_rho, tau - c_tau
-
-
-def field_twin(seed: int = 1, *, device=None, budget=None, clock: str = "fast", faults=None, bias="paper",
-               dov_error="mean", **twin_options):
-    """The twin of the paper's field experiment (see the module docstring).
-
-    seed: everything random (calibration errors, noise, refraction model error). clock:
-    "fast" or "realtime". bias: "paper" (:func:`paper_field_bias_arcsec`), "drawn" (the
-    budget's own per-session draw) or (rho, tau) arcsec. dov_error: "mean" (the budget's mean,
-    0.66"/0.66") or "drawn". Returns a :class:`mocks.twin.Twin` whose devices are not yet made.
-    """
-    from mocks.twin import build_twin
-    from mocks.world import WorldSettings
-
-    twin = build_twin(device, budget, WorldSettings(clock=clock), seed, faults=faults, **twin_options)
-    if dov_error == "mean":
-        b = twin.budget
-        twin.draws = replace(twin.draws, deflection_error_arcsec=(b["deflection.xi"].expected_mean,
-                                                                  b["deflection.eta"].expected_mean))
-    elif dov_error != "drawn":
-        raise ValueError(f"dov_error must be 'mean' or 'drawn', got {dov_error!r}")
-    if isinstance(bias, str) and bias == "drawn":
-        return twin
-    if isinstance(bias, str) and bias == "paper":
-        rho, tau = paper_field_bias_arcsec(twin)
-    else:
-        try:
-            rho, tau = (float(x) for x in bias)
-        except (TypeError, ValueError):
-            raise ValueError(f"bias must be 'paper', 'drawn' or (rho, tau) arcsec, got {bias!r}") from None
-    nominal = twin.nominal.inclinometer_bias_deg
-    twin.true_device = twin.true_device.with_bias((nominal[0] + rho / 3600.0, nominal[1] + tau / 3600.0))
-    twin.draws = replace(twin.draws, tilt_bias_deg=(rho / 3600.0, tau / 3600.0))
-    return twin
 
 
 # ---------------------------------------------------------------------------- settings
@@ -1196,75 +1120,6 @@ def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
                 result.faults.append(f"summary: {exc}")
     if result.summary is not None:
         result.summary["run"] = result.as_dict()
-
-
-# ------------------------------------------------------------------------------ front doors
-def twin_settings(*, seed: int, device, budget, clock: str, faults, bias) -> tuple[dict | None, dict]:
-    """How a field twin is made, for session.json (so that ``--resume`` can make it again), and
-    the files it names ({name: bytes}: a twin head or budget given as a Device or file, to be
-    copied into the session folder). (None, {}) when it cannot be recorded (a Budget object)."""
-    from dataclasses import asdict
-
-    from mocks.twin import Faults
-
-    files: dict = {}
-    rec = {"seed": int(seed), "clock": clock, "bias": bias if isinstance(bias, str) else [float(x) for x in bias],
-           "faults": asdict(faults) if isinstance(faults, Faults) else dict(faults or {}), "device": None,
-           "budget": None}
-    if device is not None:
-        import tomli_w
-
-        from hil.device import load_device
-
-        dev = device if isinstance(device, Device) else load_device(device)
-        files[TWIN_DEVICE] = tomli_w.dumps(dev.to_dict()).encode("utf-8")
-        rec["device"] = TWIN_DEVICE
-    if budget is not None:
-        if not isinstance(budget, (str, Path)):
-            return None, {}
-        files[TWIN_BUDGET] = read_regular(Path(budget), 4 << 20, "budget file")
-        rec["budget"] = TWIN_BUDGET
-    return rec, files
-
-
-def run_twin_session(out, *, seed: int = 1, config: RunConfig | None = None, device=None, budget=None, clock: str = "fast",
-                     faults=None, bias="paper", view=None, calibration=None, **kwargs) -> RunResult:
-    """A session from the paper's field twin (:func:`field_twin`), its truth recorded.
-
-    calibration: a calibrated device (Device or file, e.g. from
-    :func:`field.calibration_night.calibrate_field_head`) to solve with instead of the nominal
-    one; the twin's head and world stay those of ``device`` and ``seed``."""
-    twin = field_twin(seed, device=device, budget=budget, clock=clock, faults=faults, bias=bias)
-    solve_with, device_file = solving_device(twin.nominal, calibration)
-    made, files = twin_settings(seed=seed, device=device, budget=budget, clock=clock, faults=twin.faults, bias=bias)
-    return run_session(twin.devices(), out, device=solve_with, device_file=device_file, config=config,
-                       site=twin.site_info(), reference=twin.reference_info(), truth_source=twin, view=view,
-                       twin=made, twin_files=files, **kwargs)
-
-
-def resume_twin_session(folder, *, view=None, config: RunConfig | None = None, **kwargs) -> RunResult:
-    """Continue an interrupted twin session (``hil field run --resume``) with the same plan and
-    the same twin: made again from session.json's ``field.twin`` (seed, bias, faults, head,
-    budget), solved with the session's device file. A real-time twin goes on with the fast
-    clock (its clock would start again at the night's beginning, before the recorded samples);
-    the twin's fault counters start again. SessionError when the session is not a twin's."""
-    from mocks.twin import Faults
-
-    folder = Path(folder)
-    session = Session(folder)
-    made = (session.meta.get("field") or {}).get("twin")
-    if not isinstance(made, dict):
-        raise SessionError("not a twin session (session.json has no 'field.twin'): resume a real head's session with "
-                           "its device file (hil field run --resume FOLDER --device HEAD.toml)",
-                           file=folder / SESSION_JSON, field="field.twin")
-    head = session.resolve(made["device"], field="field.twin.device") if made.get("device") else None
-    budget = session.resolve(made["budget"], field="field.twin.budget") if made.get("budget") else None
-    bias = made.get("bias", "paper")
-    twin = field_twin(int(made.get("seed", 1)), device=head, budget=budget, clock="fast",
-                      faults=Faults.from_dict(made.get("faults") or {}),
-                      bias=bias if isinstance(bias, str) else tuple(bias))
-    return run_session(twin.devices(), folder, device=session.device(), truth_source=twin, view=view, config=config,
-                       resume=True, **kwargs)
 
 
 def solving_device(head: Device, calibration=None) -> tuple[Device, Path | None]:

@@ -3,7 +3,8 @@ GeoJSON) and a map of the deflection vectors (docs/astrogeodetic.md).
 
 Each session's summary (:func:`field.summary.summarize`, from its fix records) gives
 ``combined.deflection_measured``: xi (north) and eta (east) in arcsec, their
-1-sigma, and the deflection data (model) where the session had it.
+1-sigma, and the deflection data (model) where the session had it; ``time_utc`` is the UTC of
+the session's first sample. Every number's unit is in its column (property) name.
 """
 
 from __future__ import annotations
@@ -37,12 +38,21 @@ def station_row(folder) -> dict:
     site = session.site or {}
     model = d.get("model_arcsec") or [math.nan, math.nan]
     res = d.get("measured_minus_model_arcsec") or [math.nan, math.nan]
-    return {"station": folder.name, "time_utc": (session.meta.get("field") or {}).get("start_utc")
-            or session.meta.get("created_utc"), "lat_deg": site.get("lat_deg"), "lon_deg": site.get("lon_deg"),
+    return {"station": folder.name, "time_utc": first_sample_utc(session), "lat_deg": site.get("lat_deg"), "lon_deg": site.get("lon_deg"),
             "height_m": site.get("height_m"), "xi_arcsec": d["xi_arcsec"], "eta_arcsec": d["eta_arcsec"],
             "sigma_xi_arcsec": d["sigma_xi_arcsec"], "sigma_eta_arcsec": d["sigma_eta_arcsec"],
             "model_xi_arcsec": model[0], "model_eta_arcsec": model[1], "residual_xi_arcsec": res[0],
             "residual_eta_arcsec": res[1], "fixes": summary["combined"].get("fixes_used")}
+
+
+def first_sample_utc(session) -> str | None:
+    """When the station was observed: the UTC of the session's first sample with a time (the
+    devices' clock), None when no sample has one. Not session.json's ``created_utc``, which is
+    when the computer made the folder (a replayed or copied session keeps its own night)."""
+    for sample in session.samples():
+        if sample.utc:
+            return sample.utc
+    return None
 
 
 def write_stations(folders, out) -> dict[str, Path]:

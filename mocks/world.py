@@ -225,6 +225,23 @@ class WorldSettings:
         return replace(self, platform=p, weather=w)
 
 
+def site_settings(site: Site | None = None, **changes) -> WorldSettings:
+    """The paper's field world moved to ``site`` (default :data:`CHANGCHUN`), ``changes`` applied.
+
+    The night moves with the site: ``start_utc`` keeps the paper's local mean solar time
+    (2014-10-10T14:00:00Z at Changchun's longitude, 22:22 local mean time) at the site's
+    longitude, start = 14:00Z + (lambda_Changchun - lambda) / 15 h (to the second), so the local
+    sidereal time, and with it the right ascension of the sky the cameras see, is the paper
+    night's but for the sidereal rate's excess (0.66 s a degree of longitude). The cameras then
+    look at the site's own sky: its declinations follow the astronomic latitude (a southern site
+    sees southern stars). Changchun gives the default world exactly."""
+    site = CHANGCHUN if site is None else site
+    base = WorldSettings()
+    shift_s = round((CHANGCHUN.lon_deg - site.lon_deg) / 15.0 * 3600.0)
+    start = utc_iso(as_utc(base.start_utc) + timedelta(seconds=shift_s)) if shift_s else base.start_utc
+    return replace(base, site=site, start_utc=start, **changes)
+
+
 def _positive(obj, *names):
     for n in names:
         x = getattr(obj, n)

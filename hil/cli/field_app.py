@@ -110,14 +110,15 @@ class _NoticeView:
 
 #: Options a resumed run takes from the session itself (--resume refuses them).
 _SESSION_OPTIONS = ("out_dir", "calibration", "samples", "rate", "plan", "clock", "seed", "budget", "bias", "fault",
-                    "site", "dov", "reference_azimuth", "tilt_reads", "frames_every", "all_frames", "recording", "png",
+                    "site", "dov", "true_dov", "reference_azimuth", "tilt_reads", "frames_every", "all_frames", "recording", "png",
                     "frames", "full_every", "overwrite")
 
 
 def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: bool, view):
     """``--resume FOLDER``: the twin's session made again from session.json, or a real head's
     with the connections of ``--device`` (default: the session's own device file)."""
-    from field.runner import resume_twin_session, run_session
+    from field.runner import run_session
+    from field.twin import resume_twin_session
     from hil.errors import SessionError
     from hil.session import Session
     from hil.cli.common import open_devices
@@ -170,8 +171,14 @@ def run(
     bias: str = typer.Option("paper", "--bias", help="Twin only: inclinometer bias: paper, drawn or RHO,TAU arcsec."),
     fault: list[str] = typer.Option([], "--fault", help="Twin only: a fault KEY=VALUE (mocks.twin.Faults), repeatable."),
     site: Optional[tuple[float, float, float]] = typer.Option(
-        None, "--site", help="Real head: surveyed LAT LON HEIGHT (deg, deg, m)."),
-    dov: Optional[tuple[float, float]] = typer.Option(None, "--dov", help="Real head: deflection data XI ETA (arcsec)."),
+        None, "--site", help="Surveyed LAT LON HEIGHT (deg, deg, m); on the twin, the site its world is built at "
+                             "(default: the paper's Changchun pillar)."),
+    dov: Optional[tuple[float, float]] = typer.Option(
+        None, "--dov", help="Deflection data XI ETA (arcsec) handed to the solver; on the twin default: the true "
+                            "deflection plus the budget's data error."),
+    true_dov: Optional[tuple[float, float]] = typer.Option(
+        None, "--true-dov", help="Twin only: the world's true deflection of the vertical XI ETA (arcsec; default: "
+                                 "2.5 -3.0 at the paper's site, 0 0 at another --site)."),
     reference_azimuth: Optional[float] = typer.Option(None, "--reference-azimuth",
                                                       help="Real head: geodetic azimuth of X_B at turntable 0 (deg)."),
     tilt_reads: int = typer.Option(10, "--tilt-reads", help="Inclinometer readings averaged per sample."),
@@ -208,7 +215,7 @@ def run(
                                frame_every=1 if all_frames else frames_every, recording=recording, overwrite=overwrite,
                                frame_png=png, frames=frames, full_every=full_every)
             result = _new_run(ctx, out_dir, config, device, mock, calibration, clock, seed, budget, bias, fault, site,
-                              dov, reference_azimuth, view)
+                              dov, true_dov, reference_azimuth, view)
     except KeyboardInterrupt:
         code = EXIT_TERMINATED if _SIGNALLED["signal"] == "SIGTERM" else EXIT_INTERRUPTED
         if getattr(view, "started", False):
@@ -231,18 +238,21 @@ def run(
         raise typer.Exit(EXIT_INTERRUPTED) from None
 
 
-#: Options of ``hil field run`` that set the twin's world, and those that describe a real head's site.
-TWIN_ONLY = ("clock", "seed", "budget", "bias", "fault")
-REAL_ONLY = ("site", "dov", "reference_azimuth")
+#: Options of ``hil field run`` that set the twin's world, and those that describe a real head's pillar
+#: only. ``--site`` and ``--dov`` apply to both: on the twin they build its world at the site and
+#: hand the solver that deflection data.
+TWIN_ONLY = ("clock", "seed", "budget", "bias", "fault", "true_dov")
+REAL_ONLY = ("reference_azimuth",)
 
 
 def _new_run(ctx, out_dir: Path, config, device, mock, calibration, clock, seed, budget, bias, fault, site, dov,
-             reference_azimuth, view):
+             true_dov, reference_azimuth, view):
     """A new session: the twin's, or the real head's of a device file with [connections]. An
-    option that does not apply to the one chosen is refused, not ignored: the twin's world has
-    its own surveyed site, deflection data and reference azimuth (session.json records them), and
-    a real head has no seed, budget, bias, faults or fast clock."""
-    from field.runner import run_session, run_twin_session, solving_device
+    option that does not apply to the one chosen is refused, not ignored: the twin's reference
+    azimuth is its world's (session.json records it), and a real head has no seed, budget,
+    bias, faults, fast clock or true deflection."""
+    from field.runner import run_session, solving_device
+    from field.twin import run_twin_session
     from hil.cli.common import open_devices
     from mocks.twin import Faults
 
@@ -250,18 +260,22 @@ def _new_run(ctx, out_dir: Path, config, device, mock, calibration, clock, seed,
     dev = load_or_none(device)
     connections = {} if dev is None else dev.tables.get("connections", {})
     if mock or not connections:
-        refuse_options(ctx, REAL_ONLY, "to the digital twin: its world has its own surveyed site, deflection data "
-                                       "and reference azimuth (recorded in session.json); they are for a real head")
+        refuse_options(ctx, REAL_ONLY, "to the digital twin: its reference azimuth is its world's (recorded in "
+                                       "session.json); it is for a real head's pillar")
         if clock not in ("fast", "realtime"):
             raise ValueError(f"--clock must be fast or realtime, got {clock!r}")
         faults = Faults.from_dict(parse_faults(fault))
-        console.print(f"digital twin of the paper's field site (seed {seed}, clock {clock}, bias {bias}); "
-                      f"solving with {calibration or 'the nominal device'}", highlight=False, markup=False)
+        where = "the paper's field site" if site is None else f"the site {site[0]:.6f} {site[1]:.6f} {site[2]:.1f} m"
+        console.print(f"digital twin of {where} (seed {seed}, clock {clock}, bias {bias}"
+                      + ("" if true_dov is None else f", true deflection {true_dov[0]:+.2f}\" {true_dov[1]:+.2f}\"")
+                      + ("" if dov is None else f", deflection data {dov[0]:+.2f}\" {dov[1]:+.2f}\"")
+                      + f"); solving with {calibration or 'the nominal device'}", highlight=False, markup=False)
         if calibration is None:
             console.print("[yellow]note:[/] the head's calibration errors stay in the result; "
                           "'hil field calibrate' first, then --calibration, removes them", highlight=False)
         return run_twin_session(out_dir, seed=seed, config=config, device=dev, budget=budget, clock=clock,
-                                faults=faults, bias=parse_bias(bias), view=view, calibration=calibration)
+                                faults=faults, bias=parse_bias(bias), view=view, calibration=calibration, site=site,
+                                true_dov=true_dov, dov=dov)
     refuse_options(ctx, TWIN_ONLY, f"to the real head of {device} (its [connections]); they set the twin's world "
                                    "(--mock uses the twin)")
     devices, _ = open_devices(dev, mock=False)

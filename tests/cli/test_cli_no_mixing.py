@@ -47,17 +47,18 @@ def test_capture_overwrite_leaves_nothing_of_the_old_session(tmp_path):
     assert (out / "notes.txt").read_text() == "mine"  # not the suite's: left alone
 
 
-@pytest.mark.parametrize("extra, named", [(["--site", "43.8", "125.4", "200"], "--site"),
-                                          (["--dov", "1", "2"], "--dov"),
-                                          (["--reference-azimuth", "64.4"], "--reference-azimuth")])
+@pytest.mark.parametrize("extra, named", [(["--reference-azimuth", "64.4"], "--reference-azimuth")])
 def test_a_twin_run_refuses_the_real_heads_site_options(tmp_path, extra, named):
+    """The twin's reference azimuth is its world's; --site and --dov build the twin's world and
+    its deflection data instead (tests/field/test_astrogeodetic.py)."""
     r = CliRunner().invoke(app, ["field", "run", "--mock", "--samples", "2", "--out", str(tmp_path / "s")] + extra)
     assert r.exit_code == 2 and f"{named} does not apply to the digital twin" in r.output, r.output
     assert not (tmp_path / "s").exists()
 
 
 @pytest.mark.parametrize("extra, named", [(["--seed", "2"], "--seed"), (["--bias", "drawn"], "--bias"),
-                                          (["--clock", "realtime"], "--clock")])
+                                          (["--clock", "realtime"], "--clock"),
+                                          (["--true-dov", "1", "2"], "--true-dov")])
 def test_a_real_head_run_refuses_the_twins_options(tmp_path, extra, named):
     """Refused before any device is opened (the example head's ports do not exist here)."""
     r = CliRunner().invoke(app, ["field", "run", "--device", str(REAL_HEAD), "--samples", "2",

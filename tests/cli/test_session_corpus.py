@@ -13,7 +13,8 @@ import pytest
 from typer.testing import CliRunner
 
 import hil.session as hs
-from field.runner import RunConfig, run_twin_session
+from field.runner import RunConfig
+from field.twin import run_twin_session
 from hil.cli import app
 from hil.errors import EXIT_BAD_INPUT, EXIT_NOTHING_SOLVED, EXIT_OK
 

@@ -10,7 +10,8 @@ from pathlib import Path
 import pytest
 
 from field.calibration_night import CALIBRATION_NIGHT, SUMMARY_FILE
-from field.runner import calibration_tilt_arcsec, field_twin
+from calibration.model import calibration_tilt_arcsec
+from field.twin import field_twin
 from hil.device import load_device, nominal_device, save_device
 
 #: every test here uses the calibration night (the session fixture, 80 samples) or runs one
@@ -136,7 +137,8 @@ def test_a_nominal_night_replayed_with_the_calibration_is_the_calibrated_night(f
     # the twin's frames and readings do not depend on the device the session is solved with, so
     # a session solved live with the nominal device and re-solved with the calibration
     # (hil field replay --device) gives the fixes of the same night solved live with it
-    from field.runner import RunConfig, replay_session, run_twin_session
+    from field.runner import RunConfig, replay_session
+    from field.twin import run_twin_session
     from field.summary import read_fixes
 
     config = RunConfig(samples=40, frame_every=0, recording=False)

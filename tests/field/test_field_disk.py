@@ -27,7 +27,8 @@ from typer.testing import CliRunner
 
 import field.runner as runner
 import hil.session as hs
-from field.runner import RunConfig, run_twin_session
+from field.runner import RunConfig
+from field.twin import run_twin_session
 from field_records import ROOT, check_records, check_summary
 from hil.cli.field_app import field_app
 from hil.errors import EXIT_NOTHING_SOLVED, EXIT_STOPPED
@@ -259,7 +260,8 @@ def test_a_full_disk_at_the_first_line_solves_nothing_and_says_so(tmp_path, monk
 SCRIPT = """
 import json, resource, signal, sys
 import field.recording
-from field.runner import RunConfig, run_twin_session
+from field.runner import RunConfig
+from field.twin import run_twin_session
 # rerun's file writer, refused by the full disk, may take no more data: Recorder.close then waits
 # out its timeout twice (flush, then disconnect), 10 s each by default. What is checked is that
 # the run ends saying so, not how long it waits: 2 s each here.

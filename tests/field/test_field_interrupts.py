@@ -20,7 +20,8 @@ import pytest
 
 import field.runner as runner
 from field.recording import Recorder
-from field.runner import RunConfig, field_twin, run_twin_session
+from field.runner import RunConfig
+from field.twin import field_twin, run_twin_session
 from field_records import check_records, check_summary, start_realtime, wait_lines
 from hil.dov import ConstantDeflection
 from hil.errors import EXIT_INTERRUPTED, EXIT_NOTHING_SOLVED, EXIT_TERMINATED

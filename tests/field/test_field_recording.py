@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from field.recording import read_recording, scan_rrd, store_chunks
-from field.runner import RunConfig, calibration_tilt_arcsec, field_twin, run_twin_session
+from calibration.model import calibration_tilt_arcsec
+from field.runner import RunConfig
+from field.twin import field_twin, run_twin_session
 from field.summary import read_fixes
 from field_records import assert_recording_matches, check_records, check_summary, start_realtime, wait_lines
 from hil.session import Session

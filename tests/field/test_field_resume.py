@@ -11,7 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from field.recording import recording_files
-from field.runner import RunConfig, resume_twin_session, run_twin_session
+from field.runner import RunConfig
+from field.twin import resume_twin_session, run_twin_session
 from field_records import check_records, check_summary, start_cli, start_realtime, wait_lines
 from hil.cli.field_app import field_app
 from hil.errors import EXIT_BAD_INPUT

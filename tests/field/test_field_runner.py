@@ -17,8 +17,9 @@ from field import plans
 from field.console import render
 from field.plans import PlanError, builtin_plan, builtin_plan_file, combine, load_plan_file, resolve_plan
 from hil.session import encode_png
-from field.runner import (FieldRunError, RunConfig, calibration_tilt_arcsec, field_twin, replay_session,
-                          run_session, run_twin_session)
+from calibration.model import calibration_tilt_arcsec
+from field.runner import FieldRunError, RunConfig, replay_session, run_session
+from field.twin import field_twin, run_twin_session
 from field.recording import read_recording
 from field.summary import RunningStats, read_fixes, write_summary
 from field_records import check_records, check_summary

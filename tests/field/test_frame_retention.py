@@ -9,7 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from field.runner import RunConfig, run_twin_session
+from field.runner import RunConfig
+from field.twin import run_twin_session
 from hil.resolve import solve_session
 from hil.session import Session, read_frame
 

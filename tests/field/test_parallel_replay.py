@@ -15,7 +15,8 @@ import json
 import pytest
 from typer.testing import CliRunner
 
-from field.runner import RunConfig, run_twin_session
+from field.runner import RunConfig
+from field.twin import run_twin_session
 from hil.cli import app
 from hil.replay import ReplayStats, solve_sessions
 from mocks.twin import Faults

@@ -276,6 +276,48 @@ def test_twin_star_positions_agree_with_skyfield(refraction):
     assert worst < 0.01
 
 
+def test_twin_at_another_site_renders_that_sites_sky():
+    """A world moved to a southern site with its own deflection (mocks.world.site_settings) renders
+    the sky of that site at its own night: the star positions agree with Skyfield at the recorded
+    (astronomic) site and time to 0.01" as at the paper's site, the cameras look at southern
+    declinations about the astronomic latitude, and the local sidereal time is the paper night's
+    but for the sidereal rate's 0.66 s a degree of longitude."""
+    from mocks.world import CHANGCHUN, Site, site_settings
+
+    site = Site(-33.9, 18.4, 50.0, -7.3, 4.1)
+    twin = build_twin(seed=5, world=site_settings(site, weather=WeatherModel.vacuum()), mag_limit=7.5)
+    truth = twin.session_truth()
+    assert truth["site"] == {"lat_deg": -33.9, "lon_deg": 18.4, "height_m": 50.0, "dov_arcsec": [-7.3, 4.1]}
+    worst, n = _twin_star_check(twin, 200.0, refraction=False)
+    assert n >= 10 and worst < 0.01
+    # where the cameras look: the rendered stars' declinations (ICRS, from the catalogue)
+    cat = _skyfield()["cat"]
+    decs = []
+    for cam in twin.devices().cameras.values():
+        st = cam.last_stars
+        rows = [int(np.nonzero(cat[:, 0] == h)[0][0]) for h in st.hip[st.mag <= 7.5]]
+        decs.append(math.degrees(float(np.mean(cat[rows, 2]))))
+    zenith_dec = truth["astronomic"]["lat_deg"]
+    # a camera at elevation E sees declinations within 90 - E of the zenith's
+    elev = min(c.elevation_deg for c in twin.nominal.cameras)
+    assert all(abs(d - zenith_dec) < 90.0 - elev + 3.0 for d in decs), (decs, zenith_dec)
+    assert float(np.mean(decs)) < 0.0  # the southern sky
+    import erfa
+
+    def last_deg(utc, lon_deg):
+        jd1, jd2 = erfa.dtf2d("UTC", utc.year, utc.month, utc.day, utc.hour, utc.minute,
+                              utc.second + utc.microsecond / 1e6)
+        return math.degrees(erfa.gmst06(jd1, jd2, jd1, jd2)) + lon_deg
+
+    paper = build_twin(seed=5, mag_limit=7.5).world
+    d_lst_s = ((last_deg(twin.world.start, site.lon_deg) - last_deg(paper.start, CHANGCHUN.lon_deg) + 180) % 360
+               - 180) * 240.0
+    # the start moves by (lambda_C - lambda) / 15 h of UTC, sidereal time by 1.0027379 times that:
+    # (lambda_C - lambda) 0.0027379 deg of hour angle, 0.66 s a degree; the start is rounded to 1 s
+    expected_s = (CHANGCHUN.lon_deg - site.lon_deg) * 0.0027379 * 240.0
+    assert abs(d_lst_s - expected_s) < 0.6, (d_lst_s, expected_s)
+
+
 # ------------------------------------------------------------- error sources reach the readings
 def _se_std(sigma: float, n: int, excess_kurtosis: float = 0.0) -> float:
     """Standard error of a sample standard deviation: sigma sqrt((kappa + 2) / (4 n))."""
