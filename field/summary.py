@@ -253,7 +253,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     signed["corrected"] = {k: np.full(len(tab), np.nan) for k in signed["per_fix"]}
     if tab.ok.any():
         comb = combine(tab.lat, tab.lon, tab.az, tab.position, tab.turntable, dov_arcsec=tab.dov)
-        attach_session_sigma(comb, session)
+        syst = attach_session_sigma(comb, session)
         g = [astronomic_to_geodetic(a, b, c, *tab.dov) if np.isfinite(a) else (np.nan,) * 3
              for a, b, c in zip(comb.corrected_lat_deg, comb.corrected_lon_deg, comb.corrected_az_deg)]
         g = np.array(g, float).reshape(-1, 3)
@@ -265,7 +265,7 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
         north, east = scorer.signed_position(comb.geodetic["lat_deg"], comb.geodetic["lon_deg"])
         out["combined"]["signed"] = {"north_m": float(north), "east_m": float(east)}
         out["combined"]["normalised_errors"] = normalised_errors(comb, session)
-        dov = measured_deflection(comb, session)
+        dov = measured_deflection(comb, session, syst)
         if dov:
             out["combined"]["deflection_measured"] = dov
         if session.truth and "inclinometer_bias_deg" in session.truth:
@@ -283,28 +283,33 @@ def summarize(session_folder, fixes_path=None) -> tuple[dict, FixTable, dict]:
     return out, tab, {"per_fix": raw, "corrected": corrected, "signed": signed}
 
 
-def attach_session_sigma(comb, session: Session) -> None:
+def attach_session_sigma(comb, session: Session):
     """Give the combined estimate its 1-sigma (:mod:`field.uncertainty`) from the session's
-    systematics; without a readable device file the estimate stays without one."""
+    systematics, and return them; without a readable device file the estimate stays without
+    one (None)."""
     from field.uncertainty import session_systematics
 
     try:
         syst = session_systematics(session)
     except Exception:  # noqa: BLE001 -- no device file or budget: no sigma rather than no summary
-        return
+        return None
     comb.attach_sigma(syst, float((session.site or {}).get("height_m") or 0.0))
+    return syst
 
 
-def measured_deflection(comb, session: Session) -> dict:
+def measured_deflection(comb, session: Session, syst=None) -> dict:
     """The deflection of the vertical the combined astronomic estimate measures at the session's
     geodetic site (:func:`hil.dov.measured_deflection_arcsec`, arcsec, north and east positive),
-    its 1-sigma (the astronomic estimate's own: no deflection data in it), the deflection data
-    of the session (the model) and measured minus model; on a twin also measured minus the
-    true deflection over its sigma. Empty without a site or a sigma."""
+    its 1-sigma (the astronomic estimate's own: no deflection data in it), what is left of each
+    error source in it (:func:`deflection_budget`, with the session's systematics ``syst``), the
+    deflection data of the session (the model) and measured minus model; on a twin also
+    measured minus the true deflection over its sigma. Empty without a site or a sigma."""
     site = session.site or {}
     out = _live_deflection(comb, site)
     if out is None:
         return {}
+    if syst is not None:
+        out["budget_left_arcsec"] = deflection_budget(comb, syst)
     xi, eta, s_xi, s_eta = (out[k] for k in ("xi_arcsec", "eta_arcsec", "sigma_xi_arcsec", "sigma_eta_arcsec"))
     model = site.get("dov_arcsec")
     if model is not None:
@@ -314,6 +319,43 @@ def measured_deflection(comb, session: Session) -> dict:
     if true is not None:
         out["true_arcsec"] = list(true)
         out["normalised_error"] = [(xi - true[0]) / s_xi, (eta - true[1]) / s_eta]
+    return out
+
+
+#: What :func:`deflection_budget` names, and what each holds.
+DEFLECTION_SOURCES = {
+    "scatter": "the fixes' scatter: inclinometer noise, centroids, met sensor, what varies fix to fix",
+    "calibration": "the calibration's covariance (its equivalent inclinometer bias)",
+    "inclinometer_bias": "the inclinometer's per-session bias (budget tilt.bias)",
+    "refraction_model": "the refraction model's error (budget refraction.model)",
+    "deflection_data": "the deflection data: not in the measurement (in the geodetic result only)",
+}
+
+
+def deflection_budget(comb, syst) -> dict:
+    """What is left of each error source of the budget in the measured deflection: 1-sigma
+    [xi, eta] arcsec per :data:`DEFLECTION_SOURCES` key. Each is the combined estimate's
+    covariance (:func:`field.uncertainty.combined_covariance`, the one that states its sigma)
+    with that source alone: xi the north part, eta the east part (arcsec of arc). A plan of two
+    or more positions cancels the body-fixed ones (the bias, the refraction model's tilt, the
+    calibration's bias equivalent): they are 0 there, as in the Monte Carlo of this mode
+    (:mod:`hil.montecarlo.astrogeodetic`). The covariance is linear in the sources, so their
+    variances add up to the stated sigma's."""
+    from field.uncertainty import Systematics, combined_covariance
+
+    zero3, zero2 = np.zeros((3, 3)), np.zeros((2, 2))
+    none = {"calibration": zero3, "calibration_source": "", "tilt_bias": 0.0, "refraction": 0.0,
+            "deflection": (0.0, 0.0)}
+    alone = {"scatter": (comb.random_cov[:2, :2], float(comb.random_cov[2, 2]), none),
+             "calibration": (zero2, 0.0, {**none, "calibration": syst.calibration}),
+             "inclinometer_bias": (zero2, 0.0, {**none, "tilt_bias": syst.tilt_bias}),
+             "refraction_model": (zero2, 0.0, {**none, "refraction": syst.refraction})}
+    out = {}
+    for name, (random_u, var_a, parts) in alone.items():
+        cov = combined_covariance(random_u, var_a, comb.lat_deg, comb.azimuth0_deg, Systematics(**parts),
+                                  comb.bias_arcsec is not None)
+        out[name] = [math.sqrt(max(cov[1, 1], 0.0)), math.sqrt(max(cov[0, 0], 0.0))]
+    out["deflection_data"] = [0.0, 0.0]
     return out
 
 
@@ -517,6 +559,11 @@ def format_table(s: dict) -> str:
                          + (f"; minus the deflection data ({d['model_arcsec'][0]:+.2f}\", {d['model_arcsec'][1]:+.2f}\"): "
                             f"{d['measured_minus_model_arcsec'][0]:+.2f}\", {d['measured_minus_model_arcsec'][1]:+.2f}\""
                             if "model_arcsec" in d else ""))
+            left = d.get("budget_left_arcsec")
+            if left:
+                lines.append("    left in it of each source (1-sigma xi/eta): " + ", ".join(
+                    f"{k.replace('_', ' ')} {v[0]:.2f}\"/{v[1]:.2f}\"" for k, v in left.items() if k != "deflection_data")
+                    + "; the deflection data are not in it")
         if "geodetic_position_m" in e:
             lines.append(f"  position error {e['geodetic_position_m']:.1f} m "
                          f"(astronomic {e['astronomic_position_m']:.1f} m)")

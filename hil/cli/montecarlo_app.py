@@ -7,6 +7,8 @@ Commands (each writes a report folder, ``--out``, and prints its table):
 * ``run BUDGET`` any budget file, ``--trials N``.
 * ``sweep NAME`` error against latitude, limiting magnitude, tilt error or refraction model.
 * ``protocols``  one turntable position against reversal and four positions, fixed bias.
+* ``astrogeodetic`` the measured deflection of the vertical: each source's share, per plan
+                 (:mod:`hil.montecarlo.astrogeodetic`).
 
 ``--workers N`` (> 1) or ``--scheduler ADDRESS`` run on Dask's distributed scheduler (a local
 cluster on 127.0.0.1, or an existing one); the numbers depend only on ``--seed`` and the trials.
@@ -214,6 +216,33 @@ def protocols(
     _print_point_rows(rows)
     out.print(f"\ndefault plan: {rec['protocol']} {rec['positions_deg']} deg: {rec['pos_m']:.1f} m, "
               f"{rec['az_arcsec']:.2f}\" (single position: {rec['single_pos_m']:.1f} m, {rec['single_az_arcsec']:.2f}\")")
+    console.print(f"report: {paths[0]}")
+
+
+@montecarlo_app.command()
+def astrogeodetic(
+    budget: Optional[Path] = typer.Option(None, "--budget", help="Budget file with a tilt.bias entry "
+                                          "(default: the paper's)."),
+    trials: int = typer.Option(2000, "--trials", "-n", help="Trials per point (48 points)."),
+    seed: int = SEED,
+    out_dir: Path = OUT,
+    overwrite: bool = OVERWRITE,
+    workers: int = WORKERS,
+    scheduler: Optional[str] = SCHEDULER,
+    latitude: str = LATITUDE,
+):
+    """The measured deflection of the vertical (xi, eta): what each error source leaves in it, per plan
+    (1, 2, 4 positions), for a calibrated and an uncalibrated head (docs/astrogeodetic.md)."""
+    from hil.montecarlo.astrogeodetic import dov_table, run_dov, write_dov_report
+
+    refuse_existing([out_dir / "astrogeodetic.md"], overwrite)
+    try:
+        base = _base(budget, latitude, 7.0)
+        rows = run_dov(base.budget, trials, seed, base=base, **_run_kwargs(workers, scheduler))
+        paths = write_dov_report(rows, out_dir, trials, seed)
+    except (HilError, ValueError) as exc:
+        _fail(exc)
+    out.print(dov_table(rows), markup=False)
     console.print(f"report: {paths[0]}")
 
 

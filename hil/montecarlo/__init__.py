@@ -6,7 +6,8 @@ Modules: :mod:`~hil.montecarlo.engine` (section 3.1's simulation of one chunk of
 :mod:`~hil.montecarlo.paper` (groups I-VI, Tables 2-5 and the paper's numbers),
 :mod:`~hil.montecarlo.protocols` (single / reversal / four-position), :mod:`~hil.montecarlo.sweeps`
 (error against latitude, limiting magnitude, tilt error and refraction model),
-:mod:`~hil.montecarlo.predict` (closed-form predictions the tests compare against),
+:mod:`~hil.montecarlo.astrogeodetic` (the measured deflection of the vertical: each source's share
+per plan), :mod:`~hil.montecarlo.predict` (closed-form predictions the tests compare against),
 :mod:`~hil.montecarlo.sky` (the catalogue's apparent places, once), :mod:`~hil.montecarlo.geometry`
 and :mod:`~hil.montecarlo.atmosphere` (vectorised frames and refraction).
 """

@@ -70,7 +70,7 @@ class Readings:
     latitude: "uniform" -- uniform in latitude, as section 3.1 says; "sphere" -- uniform on the
         sphere (sin(latitude) uniform). Both over ``lat_range_deg``.
     calibration: "star" -- items 7-8 per star (section 2.2: V_B' scattered about V_B);
-        "camera" -- one draw per camera and trial, a rigid offset of the whole field.
+        "camera" -- one draw per camera and fix, a rigid offset of the whole field.
     refraction_error: "session" -- the model error of item B is one draw per trial, delta cot(h)
         for every star (the budget's scope); "star" -- an independent draw per star.
     polar_motion: "budget" -- the true pole is drawn per trial from the budget's polar_motion

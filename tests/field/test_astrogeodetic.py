@@ -143,3 +143,49 @@ def test_stations_table_geojson_and_map_read_back(stations, tmp_path):
     with Image.open(tmp_path / "st" / "stations.png") as img:
         assert img.format == "PNG" and img.size == (840, 720)  # 7 x 6 in at 120 dpi
         assert len(img.convert("L").getcolors(1 << 16)) > 10  # drawn on, not blank
+
+
+@pytest.mark.parametrize("name", ["cape", "tromso"])
+def test_what_is_left_of_each_source_is_stated_beside_the_result(stations, name):
+    """Four positions cancel the body-fixed sources; the parts' variances add up to the stated
+    sigma's (the covariance is linear in the sources: to rounding, 1e-9 relative)."""
+    folder, _ = stations[name]
+    d = _read(folder, "summary.json")["combined"]["deflection_measured"]
+    left = d["budget_left_arcsec"]
+    assert set(left) == {"scatter", "calibration", "inclinometer_bias", "refraction_model", "deflection_data"}
+    assert left["inclinometer_bias"] == [0.0, 0.0] and left["refraction_model"] == [0.0, 0.0]
+    assert left["deflection_data"] == [0.0, 0.0]
+    for k, sig in enumerate(("sigma_xi_arcsec", "sigma_eta_arcsec")):
+        total = math.sqrt(sum(v[k] ** 2 for v in left.values()))
+        assert total == pytest.approx(d[sig], rel=1e-4)  # sigma_eta uses cos(phi) of the site, 1e-5 apart
+    text = (folder / "summary.txt").read_text(encoding="utf-8")
+    assert "left in it of each source" in text and "inclinometer bias 0.00\"/0.00\"" in text
+
+
+def test_one_position_keeps_the_body_fixed_sources_rotated_to_north_and_east():
+    """At one turntable position the inclinometer bias and the refraction model's tilt stay whole:
+    an isotropic body error of s per axis is s north and s east whatever the azimuth."""
+    import numpy as np
+
+    from field.plans import combine, lat_lon_deg, level_axes
+    from field.summary import deflection_budget
+    from field.uncertainty import Systematics
+
+    rng = np.random.default_rng(18)
+    n, lat0, lon0 = 20, -33.9, 18.4
+    az = np.full(n, 37.0)
+    _, _, up = level_axes(np.full(n, lat0), np.full(n, lon0), az)
+    up = up + rng.normal(0.0, 1.0 / 206264.8, up.shape)
+    lat, lon = lat_lon_deg(up / np.linalg.norm(up, axis=1, keepdims=True))
+    comb = combine(lat, lon, az, np.zeros(n))
+    syst = Systematics(np.diag([0.3, 0.2, 0.5]) ** 2, "test", 4.2, 0.5, (0.7, 0.7))
+    comb.attach_sigma(syst)
+    left = deflection_budget(comb, syst)
+    assert left["inclinometer_bias"] == pytest.approx([4.2, 4.2], rel=1e-12)
+    assert left["refraction_model"] == pytest.approx([0.5, 0.5], rel=1e-12)
+    a = math.radians(comb.azimuth0_deg)   # (rho, tau) -> (E, N): N = rho cos A + tau sin A
+    assert left["calibration"] == pytest.approx([math.hypot(0.3 * math.cos(a), 0.2 * math.sin(a)),
+                                                 math.hypot(0.3 * math.sin(a), 0.2 * math.cos(a))], rel=1e-9)
+    total = [math.sqrt(sum(v[k] ** 2 for v in left.values())) for k in range(2)]
+    assert total == pytest.approx([comb.sigma["lat_arcsec"],
+                                   comb.sigma["lon_arcsec"] * math.cos(math.radians(comb.lat_deg))], rel=1e-9)
