@@ -9,23 +9,23 @@ the trials' signed ``dn_arcsec``, ``de_arcsec`` (:class:`hil.montecarlo.engine.T
 deflection *data* (Table 1 item A) switched off, since the measurement does not use it.
 
 Points: every plan of :data:`hil.montecarlo.protocols.PROTOCOLS` (1, 2 and 4 turntable positions,
-one fix each), for two heads:
+one fix each), each error source alone, then all of them for three heads (:data:`HEADS`):
 
-* ``calibrated``: the head after a calibration; what is left of the calibration is Table 1's
-  items 7-8 (``calibration.*``), read as one rigid offset of each camera's field
-  (``Readings.calibration = "camera"``). The engine draws it anew for every fix, so over P
-  positions it averages like a random error; a night's residual is one offset for all fixes,
-  whose body-fixed part the positions cancel (as for the device.* errors);
-* ``uncalibrated``: the nominal device file on a head with the budget's ``device.*`` errors
-  (focal length, principal point, k1, mount angles), items 7-8 off.
+* ``paper (items 7-8)``: the paper's calibration error, Table 1's items 7-8 (``calibration.*``),
+  drawn per star (the paper's reading);
+* ``uncalibrated (device.*)``: the nominal device file on a head off by the budget's ``device.*``
+  errors (focal length, principal point, k1, mount angles), one true head a trial, the same for
+  all its fixes, as on a night;
+* ``calibrated``: neither: what the plan leaves of the other sources when the head is known.
+  The calibration's own residual is the session's (its fit archive's covariance), which the
+  summary adds beside the measured deflection (:func:`field.summary.deflection_budget`).
 
-Both add the inclinometer's per-session bias (``tilt.bias``). Each source alone, then all of them.
-The statistic is the standard deviation (ddof 1) of the signed error over the solved trials, and
-its standard error sigma / sqrt(2 (n - 1)). The plans' positions turn every body-fixed error with
-the table (the bias, the refraction model's lift, a camera's rigid offset), so two or four
-positions cancel their tilt part (:mod:`hil.montecarlo.protocols`); the summary of a field
-session states the same rule per source beside its measured deflection
-(:func:`field.summary.measured_deflection`, docs/astrogeodetic.md).
+Every head has the inclinometer's per-session bias (``tilt.bias``). The sources every head shares
+are run once a plan (head "every head"). The statistic is the standard deviation (ddof 1) of
+the signed error over the solved trials, and its standard error sigma / sqrt(2 (n - 1)). The
+plans' positions turn every body-fixed error with the table (the bias, a true head's mount
+errors), so two or four positions cancel its tilt part (:mod:`hil.montecarlo.protocols`); the
+summary of a field session states the same rule per source (docs/astrogeodetic.md).
 
 One fix per position: in a session of n fixes a position the random sources (:data:`RANDOM`)
 shrink by sqrt(n); the others are fixed for the night and do not.
@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from hil.budget import Budget
-from hil.montecarlo.engine import MonteCarloError, Readings, Scenario
+from hil.montecarlo.engine import MonteCarloError, Scenario
 from hil.montecarlo.protocols import PROTOCOLS
 from hil.montecarlo.runner import run_many
 
@@ -49,20 +49,24 @@ from hil.montecarlo.runner import run_many
 SOURCES = {
     "inclinometer noise (item 1)": ("tilt.noise",),
     "centroids (item 2)": ("centroid.noise",),
-    "calibration residual (items 7-8)": ("calibration",),
-    "head's device errors (device.*)": ("device",),
     "met sensor (items 3-5)": ("met",),
     "refraction model (item B)": ("refraction.model",),
     "polar motion (item 9)": ("polar_motion",),
     "inclinometer bias (tilt.bias)": ("tilt.bias",),
+    "calibration error (items 7-8)": ("calibration",),
+    "true head's device errors (device.*)": ("device",),
 }
 #: Sources drawn anew for every fix (they average down over a session's fixes).
-RANDOM = ("inclinometer noise (item 1)", "centroids (item 2)", "met sensor (items 3-5)")
+RANDOM = ("inclinometer noise (item 1)", "centroids (item 2)", "met sensor (items 3-5)",
+          "calibration error (items 7-8)")
 ALL = "all sources"
-#: The heads compared: label -> the sources it has.
+SHARED = "every head"
+#: The sources every head has, and the heads compared: label -> the source of its own (or None).
+COMMON = tuple(SOURCES)[:6]
 HEADS = {
-    "calibrated": tuple(k for k in SOURCES if k != "head's device errors (device.*)"),
-    "uncalibrated": tuple(k for k in SOURCES if k != "calibration residual (items 7-8)"),
+    "paper (items 7-8)": "calibration error (items 7-8)",
+    "uncalibrated (device.*)": "true head's device errors (device.*)",
+    "calibrated": None,
 }
 
 
@@ -87,23 +91,30 @@ class DovRow:
         return dict(self.__dict__)
 
 
-def dov_points(budget: Budget, base: Scenario | None = None) -> list[tuple[str, str, str, Scenario]]:
-    """The points (plan, head, source, Scenario) of the scenario (module docstring)."""
+def dov_points(budget: Budget, base: Scenario | None = None, sources=None) -> list[tuple[str, str, str, Scenario]]:
+    """The points (plan, head, source, Scenario) of the scenario (module docstring); ``sources``:
+    only these labels (of :data:`SOURCES` and :data:`ALL`), default all."""
     from hil.montecarlo.paper import PAPER_READINGS
 
     if budget["tilt.bias"].distribution == "none":
         raise MonteCarloError("the astrogeodetic scenario needs the budget's tilt.bias entry (the inclinometer's "
                               "per-session bias); this budget has none")
     base = base or Scenario(budget, readings=PAPER_READINGS)
-    readings = Readings(**{**base.readings.__dict__, "calibration": "camera"})
+    only = None if sources is None else set(sources)
+    unknown = sorted((only or set()) - set(SOURCES) - {ALL})
+    if unknown:
+        raise MonteCarloError(f"unknown source(s) {unknown}; known: {', '.join([*SOURCES, ALL])}")
+    rows = [(SHARED, source, (source,)) for source in COMMON]
+    for head, own in HEADS.items():
+        rows += ([(head, own, (own,))] if own else []) + [(head, ALL, COMMON + ((own,) if own else ()))]
     points = []
     for plan, positions in PROTOCOLS.items():
-        for head, sources in HEADS.items():
-            for source in (*sources, ALL):
-                names = [n for s in (sources if source == ALL else (source,)) for n in SOURCES[s]]
-                points.append((plan, head, source, base.with_(budget=budget.only(*names), readings=readings,
-                                                               positions_deg=positions,
-                                                               label=f"{plan}, {head}: {source}")))
+        for head, source, labels in rows:
+            if only is not None and source not in only:
+                continue
+            names = [n for label in labels for n in SOURCES[label]]
+            points.append((plan, head, source, base.with_(budget=budget.only(*names), positions_deg=positions,
+                                                           label=f"{plan}, {head}: {source}")))
     return points
 
 
@@ -119,9 +130,10 @@ def _row(plan: str, head: str, source: str, scn: Scenario, trials) -> DovRow:
                   s_xi * k, s_eta * k, n, int(len(trials) - n))
 
 
-def run_dov(budget: Budget, n_trials: int, seed: int = 0, *, base: Scenario | None = None, **kwargs) -> list[DovRow]:
+def run_dov(budget: Budget, n_trials: int, seed: int = 0, *, base: Scenario | None = None, sources=None,
+            **kwargs) -> list[DovRow]:
     """Run every point of :func:`dov_points` (keywords as :func:`hil.montecarlo.runner.run_many`)."""
-    points = dov_points(budget, base)
+    points = dov_points(budget, base, sources)
     trials = run_many([p[3] for p in points], n_trials, seed, label="astrogeodetic", **kwargs)
     return [_row(*p, t) for p, t in zip(points, trials)]
 
@@ -149,8 +161,9 @@ def write_dov_report(rows: list[DovRow], out, n_trials: int, seed: int) -> list[
         f"{n_trials} trials a point, seed {seed}. Standard deviation of the error of the measured xi (north) and "
         "eta (east) over the solved trials, one fix per turntable position, the deflection data off (the "
         "measurement does not use them); standard error of each sigma at most "
-        f"{worst_se:.3f}\". A calibrated head keeps Table 1's items 7-8 as one offset per camera; an uncalibrated "
-        "one has the budget's device.* errors. In a session of n fixes a position the random sources ("
+        f"{worst_se:.3f}\". Heads: the paper's calibration error (Table 1 items 7-8, per star), an uncalibrated "
+        "head (the budget's device.* errors, one true head a trial) and a calibrated one (neither; its fit's "
+        "residual is the session's). In a session of n fixes a position the random sources ("
         + ", ".join(RANDOM) + ") shrink by sqrt(n), the others stay.", "", dov_table(rows), "",
         "![astrogeodetic](astrogeodetic.png)", ""])
     md = out / "astrogeodetic.md"
@@ -165,35 +178,33 @@ def write_dov_report(rows: list[DovRow], out, n_trials: int, seed: int) -> list[
 
 
 def plot_dov(rows: list[DovRow], path) -> None:
-    """One panel a head: per source, sigma of xi and eta (arcsec) for each plan, as bars."""
+    """Per row of the table (a source, or a head's own source and all its sources), sigma of xi
+    and eta (arcsec) for each plan, as bars."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    heads = list(dict.fromkeys(r.head for r in rows))
     plans = list(dict.fromkeys(r.plan for r in rows))
-    fig, axes = plt.subplots(1, len(heads), figsize=(6.0 * len(heads), 5.2), dpi=110, squeeze=False)
+    keys = list(dict.fromkeys((r.head, r.source) for r in rows))
+    by = {(r.plan, r.head, r.source): r for r in rows}
+    fig, ax = plt.subplots(figsize=(10.0, 1.2 + 0.42 * len(keys)), dpi=110)
     colours = {"single": "#c0392b", "reversal": "#2980b9", "four-position": "#27ae60"}
-    for ax, head in zip(axes[0], heads):
-        sources = list(dict.fromkeys(r.source for r in rows if r.head == head))
-        y = np.arange(len(sources))
-        h = 0.8 / (2 * len(plans))
-        for i, plan in enumerate(plans):
-            by = {r.source: r for r in rows if r.head == head and r.plan == plan}
-            for j, (comp, hatch) in enumerate((("sigma_xi", ""), ("sigma_eta", "//"))):
-                vals = [getattr(by[s], comp) if s in by else np.nan for s in sources]
-                ax.barh(y - 0.4 + h * (2 * i + j + 0.5), vals, height=h, color=colours.get(plan, "#7f8c8d"),
-                        hatch=hatch, edgecolor="white", linewidth=0.3,
-                        label=f"{plan}: {'xi' if j == 0 else 'eta'}")
-        ax.set_yticks(y)
-        ax.set_yticklabels(sources, fontsize=8)
-        ax.invert_yaxis()
-        ax.set_xlabel("1-sigma of the measured deflection's error, one fix a position (arcsec)")
-        ax.set_title(f"{head} head")
-        ax.grid(axis="x", alpha=0.3)
-    axes[0][-1].legend(fontsize=7, loc="lower right", framealpha=0.85)
-    fig.suptitle("astrogeodetic mode: what each error source leaves in xi (solid) and eta (hatched), per plan")
-    fig.tight_layout()
+    y = np.arange(len(keys))
+    h = 0.8 / (2 * len(plans))
+    for i, plan in enumerate(plans):
+        for j, (comp, hatch) in enumerate((("sigma_xi", ""), ("sigma_eta", "//"))):
+            vals = [getattr(by[(plan, *k)], comp) if (plan, *k) in by else np.nan for k in keys]
+            ax.barh(y - 0.4 + h * (2 * i + j + 0.5), vals, height=h, color=colours.get(plan, "#7f8c8d"), hatch=hatch,
+                    edgecolor="white", linewidth=0.3, label=f"{plan}: {'xi' if j == 0 else 'eta'}")
+    ax.set_yticks(y)
+    ax.set_yticklabels([source if head == SHARED else f"{head}: {source}" for head, source in keys], fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel("1-sigma of the measured deflection's error, one fix a position (arcsec)")
+    ax.grid(axis="x", alpha=0.3)
+    fig.legend(*ax.get_legend_handles_labels(), loc="lower center", ncol=len(plans) * 2, fontsize=8, frameon=False)
+    ax.set_title("astrogeodetic mode: what each error source leaves in xi (solid) and eta (hatched), per plan",
+                 fontsize=10)
+    fig.tight_layout(rect=(0.0, 0.5 / (1.2 + 0.42 * len(keys)), 1.0, 1.0))
     fig.savefig(path)
     plt.close(fig)
