@@ -72,6 +72,14 @@ def test_the_twin_is_at_the_chosen_site_with_the_chosen_deflection(stations, nam
     data = want.get("dov") or [t + e for t, e in zip(want["true_dov"], err)]
     assert site["dov_arcsec"] == pytest.approx(list(data), abs=1e-12)
     assert [d - t for d, t in zip(site["dov_arcsec"], want["true_dov"])] == pytest.approx(err, abs=1e-12)
+    # what --resume makes the twin again from: the site and deflections are recorded
+    from field.twin import field_twin
+
+    made = meta["field"]["twin"]
+    assert made["site"] == list(want["site"]) and made["true_dov"] == list(want["true_dov"])
+    assert made.get("dov") == (list(want["dov"]) if "dov" in want else None)
+    again = field_twin(made["seed"], site=made["site"], true_dov=made["true_dov"], dov=made.get("dov"))
+    assert again.site_info() == site and again.session_truth()["site"] == truth
     # the night moves with the site: the paper's local mean solar time (22:22) at its longitude
     from hil.timescale import as_utc
     from mocks.world import CHANGCHUN

@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import replace
+from datetime import timedelta
 
 import numpy as np
 import pytest
@@ -52,6 +53,30 @@ def test_default_time_is_night_at_the_site():
     for minutes in (0, 30, 60):
         alt = obs.at(ts.utc(2014, 10, 10, 14, minutes)).observe(eph["sun"]).apparent().altaz()[0]
         assert alt.degrees < -18.0
+
+
+@pytest.mark.parametrize("lat, lon", [(-33.9, 18.4), (-45.0, -70.0), (35.0, -106.0)])
+def test_a_world_moved_to_another_site_starts_at_night_there(lat, lon):
+    """site_settings keeps the paper's local mean time: Skyfield's Sun from the new site is below
+    -18 deg (astronomical night) for the first hour of the session (the October night is long
+    enough at these latitudes; one at 69 N in June would have none)."""
+    from pathlib import Path
+
+    import skyfield_data
+    from skyfield.api import load, load_file, wgs84
+
+    from hil.timescale import as_utc
+    from mocks.world import site_settings
+
+    settings = site_settings(Site(lat, lon, 50.0))
+    start = as_utc(settings.start_utc)
+    eph = load_file(str(Path(skyfield_data.get_skyfield_data_path()) / "de421.bsp"))
+    ts = load.timescale(builtin=True)
+    obs = eph["earth"] + wgs84.latlon(lat, lon, elevation_m=50.0)
+    for minutes in (0, 30, 60):
+        t = ts.from_datetime(start + timedelta(minutes=minutes))
+        assert obs.at(t).observe(eph["sun"]).apparent().altaz()[0].degrees < -18.0
+    assert site_settings().start_utc == WorldSettings().start_utc  # the paper's site: the paper's night
 
 
 def test_astronomic_position_from_deflection():
