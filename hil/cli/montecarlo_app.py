@@ -223,7 +223,7 @@ def protocols(
 def astrogeodetic(
     budget: Optional[Path] = typer.Option(None, "--budget", help="Budget file with a tilt.bias entry "
                                           "(default: the paper's)."),
-    trials: int = typer.Option(2000, "--trials", "-n", help="Trials per point (48 points)."),
+    trials: int = typer.Option(2000, "--trials", "-n", help="Trials per point (33 points)."),
     seed: int = SEED,
     out_dir: Path = OUT,
     overwrite: bool = OVERWRITE,
@@ -232,7 +232,8 @@ def astrogeodetic(
     latitude: str = LATITUDE,
 ):
     """The measured deflection of the vertical (xi, eta): what each error source leaves in it, per plan
-    (1, 2, 4 positions), for a calibrated and an uncalibrated head (docs/astrogeodetic.md)."""
+    (1, 2, 4 positions), for the paper's calibration error, an uncalibrated and a calibrated head
+    (docs/astrogeodetic.md)."""
     from hil.montecarlo.astrogeodetic import dov_table, run_dov, write_dov_report
 
     refuse_existing([out_dir / "astrogeodetic.md"], overwrite)
