@@ -319,6 +319,7 @@ class Combined:
 
         pinv = None if self.design is None else np.linalg.pinv(self.design[0])
         k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv)
+        self.shared = (k, s)  # what each shared source adds: field.summary.deflection_budget
         # the positions' disagreement the shared sources explain is not an error of their own
         self.random_cov = _random_cov(self.positions, self.design, e @ s @ e.T)[0]
         cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
