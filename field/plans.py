@@ -69,7 +69,7 @@ from pathlib import Path
 
 import numpy as np
 
-from hil.plan import PlanStep, expand_plan, read_plan
+from hil.plan import PlanStep, expand_plan, position_key, read_plan
 from hil.dov import astronomic_to_geodetic
 from hil.units import ARCSEC
 
@@ -136,11 +136,6 @@ class Plan:
         for s in self.steps:
             lines += ["", "[[position]]", f"turntable_deg = {float(s.turntable_deg)!r}", f"samples = {int(s.samples)}"]
         return "\n".join(lines) + "\n"
-
-
-def position_key(angle_deg: float) -> float:
-    """The angle (deg) that names a turntable position: wrapped into [0, 360), rounded to 1e-6."""
-    return round(float(angle_deg) % 360.0, 6) % 360.0
 
 
 def builtin_plan(name: str, samples: int = 1000) -> Plan:

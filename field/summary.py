@@ -205,7 +205,7 @@ def _stats(errs: dict[str, np.ndarray], mask: np.ndarray) -> dict:
 
 
 def _grouped(errs, tab: FixTable, ok: np.ndarray) -> dict:
-    from field.plans import position_key
+    from hil.plan import position_key
 
     out = {"overall": {"fixes": int(ok.sum()), **_stats(errs, ok)}, "positions": {}}
     keys = np.array([position_key(p) for p in tab.position])
@@ -744,7 +744,7 @@ def session_figures(tab: FixTable, signed: dict, summary: dict) -> dict:
     """Figs. 9 and 10 of the paper for this session, signed: {file name: Figure}. ``signed``:
     :meth:`hil.score.Scorer.signed` of each fix as solved (``per_fix``) and of each fix with the
     inclinometer bias removed (``corrected``)."""
-    from field.plans import position_key
+    from hil.plan import position_key
 
     keys = np.array([position_key(p) for p in tab.position])
     against = summary["scored_against"]

@@ -183,7 +183,7 @@ def star_pixels(fixes, cell_px: float = 16.0) -> dict:
     iterable of (plan turntable angle deg, the fix record's ``stars`` list). The uses are pooled
     in cells of ``cell_px`` (a star tracked over many fixes is one cell): u, v the cell's mean,
     weight its number of uses, as the fixes weigh them."""
-    from field.plans import position_key
+    from hil.plan import position_key
 
     pool: dict = {}
     for angle, stars in fixes:
@@ -217,7 +217,7 @@ def combined_response(syst: "Systematics", positions, pixels: dict | None, desig
     pseudo-inverse, rows u_E, u_N, b_rho, b_tau) takes what turns with the table into the bias
     and leaves the rest in u; with no design (one position, bias not estimated) u is the
     positions' mean. The azimuth is the mean of the positions' d_A."""
-    from field.plans import position_key
+    from hil.plan import position_key
 
     rs, s = [], np.zeros((0, 0))
     for p in positions:

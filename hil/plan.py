@@ -179,3 +179,8 @@ def expand_plan(plan: list[PlanStep] | None, samples: int | None) -> list[float 
     if samples < 1:
         raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
     return [one_pass[k % len(one_pass)] for k in range(int(samples))]
+
+
+def position_key(angle_deg: float) -> float:
+    """The angle (deg) that names a turntable position: wrapped into [0, 360), rounded to 1e-6."""
+    return round(float(angle_deg) % 360.0, 6) % 360.0
