@@ -43,7 +43,7 @@ def test_calibrate_solve_strict_exits_1_on_a_fail_and_still_writes_the_files(tmp
     (calibration.verdict). Without --strict that exits 0, with it 1; both write the files."""
     import json
 
-    from calibration.capture import capture_twin_calibration
+    from calibration.twin import capture_twin_calibration
     from calibration.plan import CalibrationPlan
     from hil.cli.calibrate_app import EXIT_VERDICT_FAIL
     from hil.device import nominal_device

@@ -155,14 +155,18 @@ def test_stations_table_geojson_and_map_read_back(stations, tmp_path):
 
 @pytest.mark.parametrize("name", ["cape", "tromso"])
 def test_what_is_left_of_each_source_is_stated_beside_the_result(stations, name):
-    """Four positions cancel the body-fixed sources; the parts' variances add up to the stated
-    sigma's (the covariance is linear in the sources: to rounding, 1e-9 relative)."""
+    """Four positions cancel the inclinometer bias; the calibration's and the refraction model's
+    errors leave what the positions' different star fields do not cancel (field.uncertainty:
+    carried through the stars each position used), less than the scatter of 24 fixes; the parts'
+    variances add up to the stated sigma's (the covariance is linear in the sources: to
+    rounding, 1e-9 relative)."""
     folder, _ = stations[name]
     d = _read(folder, "summary.json")["combined"]["deflection_measured"]
     left = d["budget_left_arcsec"]
     assert set(left) == {"scatter", "calibration", "inclinometer_bias", "refraction_model", "deflection_data"}
-    assert left["inclinometer_bias"] == [0.0, 0.0] and left["refraction_model"] == [0.0, 0.0]
-    assert left["deflection_data"] == [0.0, 0.0]
+    assert left["inclinometer_bias"] == [0.0, 0.0] and left["deflection_data"] == [0.0, 0.0]
+    for src in ("calibration", "refraction_model"):
+        assert all(0.0 <= v < max(left["scatter"]) for v in left[src]), (src, left)
     for k, sig in enumerate(("sigma_xi_arcsec", "sigma_eta_arcsec")):
         total = math.sqrt(sum(v[k] ** 2 for v in left.values()))
         assert total == pytest.approx(d[sig], rel=1e-4)  # sigma_eta uses cos(phi) of the site, 1e-5 apart
@@ -171,13 +175,17 @@ def test_what_is_left_of_each_source_is_stated_beside_the_result(stations, name)
 
 
 def test_one_position_keeps_the_body_fixed_sources_rotated_to_north_and_east():
-    """At one turntable position the inclinometer bias and the refraction model's tilt stay whole:
-    an isotropic body error of s per axis is s north and s east whatever the azimuth."""
+    """At one turntable position the inclinometer bias stays whole: an isotropic body error of s
+    per axis is s north and s east whatever the azimuth. The calibration's and the refraction
+    model's errors (the nominal head's budget sizes, carried through every camera's whole field)
+    stay too; the parts add up to the stated sigma."""
     import numpy as np
 
     from field.plans import combine, lat_lon_deg, level_axes
     from field.summary import deflection_budget
-    from field.uncertainty import Systematics
+    from field.uncertainty import Systematics, budget_camera_cov, calibration_effect_cov
+    from hil.budget import load_budget
+    from hil.device import nominal_device
 
     rng = np.random.default_rng(18)
     n, lat0, lon0 = 20, -33.9, 18.4
@@ -186,14 +194,13 @@ def test_one_position_keeps_the_body_fixed_sources_rotated_to_north_and_east():
     up = up + rng.normal(0.0, 1.0 / 206264.8, up.shape)
     lat, lon = lat_lon_deg(up / np.linalg.norm(up, axis=1, keepdims=True))
     comb = combine(lat, lon, az, np.zeros(n))
-    syst = Systematics(np.diag([0.3, 0.2, 0.5]) ** 2, "test", 4.2, 0.5, (0.7, 0.7))
+    device = nominal_device()
+    cov = budget_camera_cov(device, load_budget(None))
+    syst = Systematics(calibration_effect_cov(device, cov), "test", 4.2, 0.5, (0.7, 0.7), cov, device)
     comb.attach_sigma(syst)
     left = deflection_budget(comb, syst)
     assert left["inclinometer_bias"] == pytest.approx([4.2, 4.2], rel=1e-12)
-    assert left["refraction_model"] == pytest.approx([0.5, 0.5], rel=1e-12)
-    a = math.radians(comb.azimuth0_deg)   # (rho, tau) -> (E, N): N = rho cos A + tau sin A
-    assert left["calibration"] == pytest.approx([math.hypot(0.3 * math.cos(a), 0.2 * math.sin(a)),
-                                                 math.hypot(0.3 * math.sin(a), 0.2 * math.cos(a))], rel=1e-9)
+    assert min(left["calibration"]) > 0.0 and min(left["refraction_model"]) > 0.0
     total = [math.sqrt(sum(v[k] ** 2 for v in left.values())) for k in range(2)]
     assert total == pytest.approx([comb.sigma["lat_arcsec"],
                                    comb.sigma["lon_arcsec"] * math.cos(math.radians(comb.lat_deg))], rel=1e-9)
