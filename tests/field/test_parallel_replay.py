@@ -1,8 +1,8 @@
 """Replays on several processes and through a Dask scheduler give the records of one process.
 
-Two twin sessions: a four-position night of 130 samples (the turntable moves between positions,
-the apparent-place cache is refilled every 61 s, so chunk boundaries fall before, on and after
-both) and a reversal night with device faults (samples solved without a camera) and the frames
+Two twin sessions: a four-position night of 85 samples (the turntable moves before samples 22, 43
+and 64, and the apparent-place cache is refilled after 60 s, about sample 61: with 20-sample
+chunks the boundaries 20, 40, 60 and 80 fall about each move and before and after the refill) and a reversal night with device faults (samples solved without a camera) and the frames
 of samples 19, 20 and 39 deleted (not solved, on both sides of chunk boundaries). Every record
 is compared as JSON text, byte for byte, without ``timings_ms`` (wall clock: it differs between
 two runs in one process too). Small chunks (20 samples) put many
@@ -33,7 +33,7 @@ def _text(record: dict) -> str:
 def nights(tmp_path_factory):
     root = tmp_path_factory.mktemp("nights")
     a, b = root / "night-01", root / "night-02"
-    run_twin_session(a, seed=1, config=RunConfig(samples=130, recording=False, frame_png="stored"))
+    run_twin_session(a, seed=1, config=RunConfig(samples=85, recording=False, frame_png="stored"))
     run_twin_session(b, seed=2, faults=Faults(timeout_every={"inclinometer": 71, "cam1": 9}),
                      config=RunConfig(samples=45, plan="reversal", recording=False, frame_png="stored"))
     for line in (b / "samples.jsonl").read_text().splitlines():  # the samples about a boundary lost
@@ -58,11 +58,11 @@ def one_process(nights):
 
 def test_the_sessions_cross_what_a_chunk_must_carry(one_process):
     recs = [json.loads(t) for _, t in one_process]
-    assert len(recs) == 175
+    assert len(recs) == 130
     assert all(r["mode"] == "tracking" for r in recs if r["ok"])  # the first from the site prior
     assert len({r["p_false"] for r in recs if r["ok"]}) > 100  # p_false depends on each prior
-    assert [r["sample"] for r in recs[130:] if not r["ok"]] == [19, 20, 39]
-    assert any(r.get("warnings") for r in recs[130:])  # the camera faults
+    assert [r["sample"] for r in recs[85:] if not r["ok"]] == [19, 20, 39]
+    assert any(r.get("warnings") for r in recs[85:])  # the camera faults
 
 
 def _of_night(one_process, k):
@@ -76,7 +76,7 @@ def test_chunks_on_two_workers_give_the_records_of_one_process(nights, cluster, 
     got = [(i, _text(fix.record())) for i, _, fix in solve_sessions(nights, client=client, chunk=20, warmup=3,
                                                                     stats=stats)]
     assert got == one_process
-    assert stats.chunks == 7 + 3  # ceil(130 / 20) + ceil(45 / 20)
+    assert stats.chunks == 5 + 3  # ceil(85 / 20) + ceil(45 / 20)
     assert stats.resolved_again <= 2  # a warm-up of 3 reaches one process's state (the check would catch it if not)
 
 
