@@ -43,7 +43,8 @@ Tracking (:func:`identify_tracking`)
     stars are demoted). Solutions
     are ranked by matches, then by prior + residual + magnitude chi-square; ``p_false`` is the
     larger of the chance model (with Gaussian-weighted areas: a chance star far out in the prior's
-    gate is that much less likely than the truth) and the posterior weight of the rivals.
+    gate is that much less likely than the truth) and the posterior weight of the rivals (those
+    of a distinct attitude: matching one star to either star of an unresolved pair is no rival).
 
 Known limits: a frame needs one camera with two stars and at least four stars in all to be
 identified lost-in-space with p_false <= 1e-3 (three stars, one per camera, need a prior).
@@ -967,15 +968,23 @@ def _tracking_cost(s: _Solution) -> float:
     return s.prior_chi2 + s.chi2 + s.mag_chi2
 
 
+#: A competing tracking solution whose attitude lies within this many combined 1-sigma of the
+#: best one's is the same attitude, not a rival (e.g. one star matched to either component of
+#: an unresolved double star): it does not make the best one false.
+SAME_ATTITUDE_SIGMA = 3.0
+
+
 def _rank_tracking(sols: list[_Solution]) -> _Solution:
     """Most matches, then smallest prior + residual + magnitude chi-square; p_false includes the
-    posterior weight ``exp(-dcost / 2)`` of the competing solutions with as many matches."""
+    posterior weight ``exp(-dcost / 2)`` of the competing solutions with as many matches and a
+    distinct attitude (more than :data:`SAME_ATTITUDE_SIGMA` combined sigma from the best)."""
     n_best = max(len(s.match) for s in sols)
     top = [s for s in sols if len(s.match) == n_best]
     top.sort(key=_tracking_cost)
     best = top[0]
     cost0 = _tracking_cost(best)
-    rivals = top[1:]
+    rivals = [s for s in top[1:] if not fr.rotation_angle(best.R, s.R)
+              <= SAME_ATTITUDE_SIGMA * math.hypot(best.sigma_att, s.sigma_att)]
     if rivals:
         w = sum(math.exp(-0.5 * min(700.0, _tracking_cost(s) - cost0)) for s in rivals)
         best.p_false = max(best.p_false, w / (1.0 + w))

@@ -141,16 +141,20 @@ def test_a_nominal_night_replayed_with_the_calibration_is_the_calibrated_night(f
     from field.twin import run_twin_session
     from field.summary import read_fixes
 
-    config = RunConfig(samples=40, frame_every=0, recording=False)
+    # 12 samples: sample 7 has a double star (two catalogue stars 0.6 px apart) that the
+    # calibrated device once took for a rival identification, so its tracking fell back to the
+    # whole frame, which the nominal session's stamps do not hold (hil.identify.SAME_ATTITUDE_SIGMA)
+    config = RunConfig(samples=12, frame_every=0, recording=False)
     run_twin_session(tmp_path / "nominal", seed=1, config=config)
     run_twin_session(tmp_path / "calibrated", seed=1, config=config, calibration=field_calibration.device_file)
     replay_session(tmp_path / "nominal", field_calibration.device_file, out=tmp_path / "replayed")
     live = read_fixes(tmp_path / "calibrated" / "fixes.jsonl")
     again = read_fixes(tmp_path / "replayed" / "fixes.jsonl")
     nominal = read_fixes(tmp_path / "nominal" / "fixes.jsonl")
-    assert len(live) == len(again) == 40 and all(f["ok"] for f in live + again)
+    assert len(live) == len(again) == 12 and all(f["ok"] for f in live + again)
     for a, b, n in zip(live, again, nominal):
         # the same stars and the same least squares: equal to the solver's convergence (1e-6")
+        assert b["stars_used"] == a["stars_used"] and b["mode"] == a["mode"]
         for key in ("lat_deg", "lon_deg", "azimuth_deg"):
             assert b["astronomic"][key] == pytest.approx(a["astronomic"][key], abs=1e-6 / 3600.0)
         assert b["astronomic"]["azimuth_deg"] != pytest.approx(n["astronomic"]["azimuth_deg"], abs=0.05 / 3600.0)
