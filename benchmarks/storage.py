@@ -31,7 +31,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from field.runner import RunConfig, run_twin_session  # noqa: E402
+from field.runner import RunConfig  # noqa: E402
+from field.twin import run_twin_session  # noqa: E402
 from hil.resolve import solve_session  # noqa: E402
 from hil.stamps import FULL_EVERY  # noqa: E402
 
