@@ -56,7 +56,9 @@ POLICIES = ("full", "stamps", "none")
 DEFAULT_POLICY = "stamps"
 FULL_EVERY = 100
 #: Extra pixels kept about each tracking search box (see the module docstring): a prediction
-#: that moves by up to this much under another calibration still finds its whole box.
+#: that moves by up to this much under another calibration still finds its whole box. The
+#: paper budget's device terms at 5 sigma, with the prior's pointing moving as much again, move
+#: a prediction by 3.0 px, its rounded box by at most 4 (docs/formats.md "Frame retention").
 MARGIN_PX = 4
 #: The fit-window half-size (px) of the tracking centroider at the largest starting PSF sigma
 #: (1.5 px, sigma fitted): ceil(3 * 1.5) + 2 (docs/centroid.md, "Sub-pixel centroid").
