@@ -119,9 +119,13 @@ class FaultyDisk:
         monkeypatch.setattr(matplotlib.figure.Figure, "savefig", savefig)
 
 
+#: Samples of :func:`_run`: the faults land at the fourth and sixth samples or at the end.
+RUN_SAMPLES = 8
+
+
 def _run(out, *args):
     """``hil field run`` in-process (the command's own handlers, exit code and messages)."""
-    r = CliRunner().invoke(field_app, ["run", "--out", str(out), "--samples", "12", "--plan", "single", "--no-live",
+    r = CliRunner().invoke(field_app, ["run", "--out", str(out), "--samples", str(RUN_SAMPLES), "--plan", "single", "--no-live",
                                        "--frames-every", "2", "--frames", "full", "--json", *args])
     assert "Traceback" not in r.output, r.output
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
@@ -216,16 +220,16 @@ def test_a_full_disk_at_every_write_site(tmp_path, monkeypatch, site):
         assert "without its fix record" in r.stderr or "fixes.jsonl" in r.stderr
     else:  # all records whole; the summary (or the result in session.json) is what could not be written
         held = check_records(out)
-        assert len(held["lines"]) == 12
+        assert len(held["lines"]) == RUN_SAMPLES
         printed = json.loads(r.stdout.strip().splitlines()[-1])  # the summary is printed all the same
-        assert printed["samples_recorded"] == 12 and printed["fixes_solved"] == held["solved"]
+        assert printed["samples_recorded"] == RUN_SAMPLES and printed["fixes_solved"] == held["solved"]
         assert "hil field report" in r.stderr or "session.json" in r.stderr
         if site == "figures":
             assert not (out / "fig9_position_error.png").exists() and json.loads(
                 (out / "summary.json").read_text())["figures_not_written"]
         # the report writes it when there is room, from the records alone
         rep = CliRunner().invoke(field_app, ["report", str(out), "--json"])
-        assert rep.exit_code == 0 and json.loads(rep.stdout.strip().splitlines()[-1])["samples_recorded"] == 12
+        assert rep.exit_code == 0 and json.loads(rep.stdout.strip().splitlines()[-1])["samples_recorded"] == RUN_SAMPLES
 
 
 @pytest.mark.timeout(120)
