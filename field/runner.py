@@ -58,8 +58,8 @@ from typing import Callable
 
 import numpy as np
 
-from drivers.base import DeviceError, DeviceSet
-from hil.capture import call_device, read_devices
+from drivers.base import DeviceSet
+from hil.capture import move_turntable, read_devices, reconnect
 from hil.device import Device
 from field.recording import RECORDING, recording_files
 from hil.errors import HilError, SessionError, WriteError
@@ -253,21 +253,6 @@ def _device_by_name(devices: DeviceSet, name: str):
     return None
 
 
-def reconnect(device) -> str:
-    """Close and reopen a device; '' on success, else the error text."""
-    try:
-        device.close()
-    except Exception as exc:  # close() must not raise; a broken driver's close must not end the session
-        return f"close failed: {exc}"
-    try:
-        device.connect()
-    except (KeyboardInterrupt, SystemExit):
-        raise
-    except Exception as exc:  # any failure to reopen is reported in the line; the next sample retries
-        return str(exc) if isinstance(exc, DeviceError) else f"{type(exc).__name__}: {exc}"
-    return ""
-
-
 @dataclass
 class _Item:
     index: int
@@ -332,12 +317,10 @@ class Acquisition(threading.Thread):
             self.busy_with = k
             move_errors: list[str] = []
             if self.has_turntable and angle != current:
-                ok, _ = call_device(move_errors, "turntable", lambda a=angle: self.devices.turntable.move_to(
-                    a, wait=True, timeout_s=self.config.move_timeout_s))
-                if ok:
+                if move_turntable(self.devices.turntable, angle, move_errors, timeout_s=self.config.move_timeout_s):
                     current = angle
-                else:
-                    self._reconnect(self.devices.turntable.name, move_errors)
+                else:  # move_turntable reconnected it
+                    self.reconnects[self.devices.turntable.name] += 1
                 t_next = max(t_next, clock.now())
             if not self._wait_until(t_next):
                 return
