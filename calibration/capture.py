@@ -5,10 +5,13 @@ like :func:`hil.capture.capture_session`, and writes the same session folder (do
 :class:`hil.session.SessionWriter` (each line is on disk, frames first, when it returns, so an
 interrupted capture keeps everything before the interruption). Per position of the plan:
 
-1. move the turntable to the plan's angle and wait for it (a failed move is recorded and the
-   position skipped; the capture goes on);
+1. move the turntable to the plan's angle and wait for it, with the move of hil capture and the
+   field runner (:func:`hil.capture.move_turntable`): a failed move is recorded, the turntable
+   reconnected, and the move tried again at the next frame's time; each of the position's
+   ``frames`` is one attempt, so a frame spent on a failed move is not taken, and a position
+   whose every attempt failed is skipped (the capture goes on);
 2. wait ``dwell_s`` for the table and head to settle;
-3. ``frames`` times, ``period_s`` apart: trigger the cameras, read the inclinometer
+3. for the position's remaining frames, ``period_s`` apart: trigger the cameras, read the inclinometer
    ``tilt_reads`` times during the exposure (the line's ``tilt_deg`` is their mean, ``tilt_n``
    and ``tilt_sigma_deg`` say how many and its standard error: :class:`hil.sample.SampleLine`),
    the weather and the encoder, collect the frames (:func:`hil.capture.take_sample`, the same
@@ -36,8 +39,8 @@ from typing import Callable
 import numpy as np
 
 from calibration.plan import CalibrationPlan, check_plan
-from drivers.base import DeviceError, DeviceSet
-from hil.capture import take_sample
+from drivers.base import DeviceSet
+from hil.capture import move_turntable, take_sample
 from hil.centroid import extract_centroids
 from hil.device import Device
 from hil.session import SessionWriter
@@ -49,7 +52,8 @@ ProgressFn = Callable[[int, int, dict, dict], None]
 class CaptureReport:
     """What a calibration capture did: folder, samples written, star counts per camera (one
     list per camera, one entry per sample), error messages, samples flagged for their weather,
-    frames with no stars, positions skipped (failed moves), wall time (s)."""
+    frames with no stars, positions skipped (every move failed), frames not taken at the other
+    positions (spent on a failed move), wall time (s)."""
 
     folder: Path
     samples: int = 0
@@ -58,6 +62,7 @@ class CaptureReport:
     flagged: int = 0
     empty_frames: int = 0
     skipped_positions: list[float] = field(default_factory=list)
+    missed_frames: int = 0
     elapsed_s: float = 0.0
 
     def summary(self) -> str:
@@ -70,6 +75,8 @@ class CaptureReport:
             text += f"; {self.empty_frames} frame(s) with no stars"
         if self.skipped_positions:
             text += f"; positions skipped: {', '.join(f'{a:g}' for a in self.skipped_positions)}"
+        if self.missed_frames:
+            text += f"; {self.missed_frames} frame(s) spent on failed moves"
         return text
 
 
@@ -78,6 +85,27 @@ def _count_stars(frames: dict, max_stars: int) -> dict:
     for name, img in frames.items():
         out[name] = 0 if img is None else int(len(extract_centroids(img, max_stars=max_stars)))
     return out
+
+
+def _failed_moves(devices: DeviceSet, angle: float, n_frames: int, period_s: float, move_timeout_s: float,
+                   report: CaptureReport) -> int:
+    """Move to ``angle``, one attempt per frame of the position, ``period_s`` apart on the
+    devices' clock (:func:`hil.capture.move_turntable`: each failure is recorded in ``report``
+    and the turntable reconnected). Returns how many attempts failed before one got there,
+    ``n_frames`` when none did (the position is skipped)."""
+    clock = devices.clock
+    t_next = clock.now()
+    for failed in range(n_frames):
+        if failed:
+            t_next = t_next + timedelta(seconds=period_s)
+            clock.sleep_until(t_next)
+        errors: list[str] = []
+        ok = move_turntable(devices.turntable, angle, errors, timeout_s=move_timeout_s)
+        report.errors.extend(f"position {angle:g} deg: {e}" for e in errors)
+        if ok:
+            return failed
+    report.errors.append(f"position {angle:g} deg: position skipped ({n_frames} failed move(s))")
+    return n_frames
 
 
 def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, device: Device | None = None,
@@ -109,16 +137,15 @@ def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, devic
     total = plan.total_frames
     try:
         for angle, n_frames in zip(plan.positions, plan.frames):
-            try:
-                devices.turntable.move_to(angle, wait=True, timeout_s=move_timeout_s)
-            except DeviceError as exc:
-                report.errors.append(f"position {angle:g} deg: turntable: {exc} (position skipped)")
+            failed = _failed_moves(devices, angle, n_frames, plan.period_s, move_timeout_s, report)
+            total -= failed
+            if failed == n_frames:
                 report.skipped_positions.append(angle)
-                total -= n_frames
                 continue
+            report.missed_frames += failed
             clock.sleep(plan.dwell_s)
             t_next = clock.now()
-            for _ in range(n_frames):
+            for _ in range(n_frames - failed):
                 clock.sleep_until(t_next)
                 line, frames, centre = take_sample(devices, index, tilt_reads=plan.tilt_reads)
                 line["plan_turntable_deg"] = float(angle)
