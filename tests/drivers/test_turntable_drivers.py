@@ -307,6 +307,55 @@ def test_capture_retries_a_failed_move_on_the_next_sample(rig, tmp_path):
     assert [ln["plan_turntable_deg"] for ln in lines] == [10.0, 10.0]
 
 
+def test_field_acquisition_retries_a_failed_move_on_the_next_sample(rig):
+    """The field runner's acquisition moves with the same move_turntable: the refused move is
+    recorded, the turntable reconnected (and counted), and the next sample moves."""
+    import queue
+    import threading
+
+    from drivers.base import DeviceSet
+    from field.runner import Acquisition, RunConfig
+
+    rig.ctl_emu.fail_next_move(3)
+    out: queue.Queue = queue.Queue()
+    acq = Acquisition(DeviceSet(cameras={}, turntable=rig.tt), [10.0, 10.0],
+                      RunConfig(samples=2, rate_hz=100.0, tilt_reads=1, move_timeout_s=5.0), out, threading.Event())
+    acq.run()
+    assert acq.error is None
+    first, second = (out.get_nowait().line for _ in range(2))
+    assert rig.ctl_emu.commands.count(b"1PA10.0") == 2  # refused, then tried again
+    assert "error 103" in first["errors"][0] and first["errors"][1] == "turntable: reconnected"
+    assert acq.reconnects == {"turntable": 1}
+    assert abs(wrap180(first["turntable_deg"])) <= rig.tt.tolerance_deg  # it never left 0
+    assert "errors" not in second
+    assert abs(wrap180(second["turntable_deg"] - 10.0)) <= rig.tt.tolerance_deg
+
+
+def test_calibration_capture_retries_a_failed_move_on_the_next_frame(rig, tmp_path):
+    """The calibration capture moves with the same move_turntable: a move the controller refuses
+    once is recorded and the turntable reconnected; the position's next frame moves again, and
+    the frame spent on the failed move is not taken (1 of the 2 frames at 10 deg)."""
+    import json
+
+    from calibration.capture import capture_calibration
+    from calibration.plan import CalibrationPlan
+    from drivers.base import DeviceSet
+
+    rig.ctl_emu.fail_next_move(3)
+    plan = CalibrationPlan((10.0, 15.0), (2, 1), dwell_s=0.0, period_s=0.0, tilt_reads=1)
+    rep = capture_calibration(DeviceSet(cameras={}, turntable=rig.tt), plan, tmp_path / "s", count_stars=False,
+                              move_timeout_s=5.0)
+    lines = [json.loads(t) for t in (tmp_path / "s" / "samples.jsonl").read_text().splitlines()]
+    assert rig.ctl_emu.commands.count(b"1PA10.0") == 2  # refused, then tried again
+    assert rep.samples == 2 and rep.missed_frames == 1 and rep.skipped_positions == []
+    assert "error 103" in rep.errors[0] and rep.errors[1] == "position 10 deg: turntable: reconnected"
+    assert len(rep.errors) == 2 and "1 frame(s) spent on failed moves" in rep.summary()
+    assert [ln["plan_turntable_deg"] for ln in lines] == [10.0, 15.0]
+    for ln in lines:
+        assert "errors" not in ln
+        assert abs(wrap180(ln["turntable_deg"] - ln["plan_turntable_deg"])) <= rig.tt.tolerance_deg
+
+
 def test_motion_never_done_times_out(rig):
     rig.ctl_emu.inject("stuck")
     err, dt = _timed(lambda: rig.tt.move_to(30.0, timeout_s=0.8))
