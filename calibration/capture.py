@@ -7,15 +7,15 @@ interrupted capture keeps everything before the interruption). Per position of t
 
 1. move the turntable to the plan's angle and wait for it, with the move of hil capture and the
    field runner (:func:`hil.capture.move_turntable`): a failed move is recorded, the turntable
-   reconnected, and the move tried again at the next frame's time; each of the position's
+   reconnected, and the move tried again one ``period_s`` later; each of the position's
    ``frames`` is one attempt, so a frame spent on a failed move is not taken, and a position
    whose every attempt failed is skipped (the capture goes on);
 2. wait ``dwell_s`` for the table and head to settle;
 3. for the position's remaining frames, ``period_s`` apart: trigger the cameras, read the inclinometer
    ``tilt_reads`` times during the exposure (the line's ``tilt_deg`` is their mean, ``tilt_n``
    and ``tilt_sigma_deg`` say how many and its standard error: :class:`hil.sample.SampleLine`),
-   the weather and the encoder, collect the frames (:func:`hil.capture.take_sample`, the same
-   reading as hil capture and the field runner);
+   the weather and the encoder, collect the frames (steps 1-3 are :func:`hil.capture.acquire`,
+   the loop of hil capture and the field runner too, with its calibration schedule);
 4. count the stars in each frame (:func:`hil.centroid.extract_centroids`) for the live display
    and the line's ``"stars"`` (frames with none are counted in the report); flag the sample
    (``"calibration_flags"``, the fit sets it aside) when its weather is outside the plan's
@@ -40,7 +40,7 @@ import numpy as np
 
 from calibration.plan import CalibrationPlan, check_plan
 from drivers.base import DeviceSet
-from hil.capture import move_turntable, take_sample
+from hil.capture import acquire
 from hil.centroid import extract_centroids
 from hil.device import Device
 from hil.session import SessionWriter
@@ -87,27 +87,6 @@ def _count_stars(frames: dict, max_stars: int) -> dict:
     return out
 
 
-def _failed_moves(devices: DeviceSet, angle: float, n_frames: int, period_s: float, move_timeout_s: float,
-                   report: CaptureReport) -> int:
-    """Move to ``angle``, one attempt per frame of the position, ``period_s`` apart on the
-    devices' clock (:func:`hil.capture.move_turntable`: each failure is recorded in ``report``
-    and the turntable reconnected). Returns how many attempts failed before one got there,
-    ``n_frames`` when none did (the position is skipped)."""
-    clock = devices.clock
-    t_next = clock.now()
-    for failed in range(n_frames):
-        if failed:
-            t_next = t_next + timedelta(seconds=period_s)
-            clock.sleep_until(t_next)
-        errors: list[str] = []
-        ok = move_turntable(devices.turntable, angle, errors, timeout_s=move_timeout_s)
-        report.errors.extend(f"position {angle:g} deg: {e}" for e in errors)
-        if ok:
-            return failed
-    report.errors.append(f"position {angle:g} deg: position skipped ({n_frames} failed move(s))")
-    return n_frames
-
-
 def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, device: Device | None = None,
                         device_file=None, site: dict | None = None, reference: dict | None = None,
                         truth_source=None, progress: ProgressFn | None = None, overwrite: bool = False,
@@ -132,42 +111,46 @@ def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, devic
                                               "cameras": list(devices.cameras), "kind": "calibration"}},
                            overwrite=overwrite)
     report = CaptureReport(Path(out), stars={name: [] for name in devices.cameras})
-    clock = devices.clock
-    index = 0
     total = plan.total_frames
+    angles = [float(a) for a, n in zip(plan.positions, plan.frames) for _ in range(n)]
+    positions = [p for p, n in enumerate(plan.frames) for _ in range(n)]
+    failed = 0  # failed moves at this position
     try:
-        for angle, n_frames in zip(plan.positions, plan.frames):
-            failed = _failed_moves(devices, angle, n_frames, plan.period_s, move_timeout_s, report)
-            total -= failed
-            if failed == n_frames:
-                report.skipped_positions.append(angle)
+        for got in acquire(devices, angles, period_s=plan.period_s, turntable=devices.turntable,
+                           tilt_reads=plan.tilt_reads, move_timeout_s=move_timeout_s, positions=positions,
+                           dwell_s=plan.dwell_s):
+            angle, line, frames, index = got.angle, got.line, got.frames, got.index
+            if got.step == 0 or positions[got.step - 1] != positions[got.step]:
+                failed = 0
+            report.errors.extend(f"position {angle:g} deg: {e}" for e in got.move_errors)
+            if line is None:  # a frame spent on a failed move: the next frame tries again
+                failed += 1
+                total -= 1
+                n_frames = plan.frames[positions[got.step]]
+                report.missed_frames += 1
+                if failed == n_frames:  # every frame's move failed: the position is skipped
+                    report.missed_frames -= n_frames
+                    report.errors.append(f"position {angle:g} deg: position skipped ({n_frames} failed move(s))")
+                    report.skipped_positions.append(plan.positions[positions[got.step]])
                 continue
-            report.missed_frames += failed
-            clock.sleep(plan.dwell_s)
-            t_next = clock.now()
-            for _ in range(n_frames - failed):
-                clock.sleep_until(t_next)
-                line, frames, centre = take_sample(devices, index, tilt_reads=plan.tilt_reads)
-                line["plan_turntable_deg"] = float(angle)
-                stars = _count_stars(frames, max_stars) if count_stars else {}
-                if stars:
-                    line["stars"] = stars
-                flags = plan.weather.violations(line.get("met")) if line.get("met") is not None else []
-                report.empty_frames += sum(1 for k, v in stars.items() if v == 0 and frames.get(k) is not None)
-                if flags:
-                    line["calibration_flags"] = flags
-                    report.flagged += 1
-                if truth_source is not None:
-                    line["truth"] = truth_source.sample_truth(centre)
-                writer.append(line, frames)
-                report.samples += 1
-                for k, v in stars.items():
-                    report.stars[k].append(v)
-                report.errors.extend(f"sample {index}: {e}" for e in line.get("errors", []))
-                index += 1
-                if progress is not None:
-                    progress(report.samples, total, line, stars)
-                t_next = t_next + timedelta(seconds=plan.period_s)
+            line["plan_turntable_deg"] = angle
+            stars = _count_stars(frames, max_stars) if count_stars else {}
+            if stars:
+                line["stars"] = stars
+            flags = plan.weather.violations(line.get("met")) if line.get("met") is not None else []
+            report.empty_frames += sum(1 for k, v in stars.items() if v == 0 and frames.get(k) is not None)
+            if flags:
+                line["calibration_flags"] = flags
+                report.flagged += 1
+            if truth_source is not None:
+                line["truth"] = truth_source.sample_truth(got.centre)
+            writer.append(line, frames)
+            report.samples += 1
+            for k, v in stars.items():
+                report.stars[k].append(v)
+            report.errors.extend(f"sample {index}: {e}" for e in line.get("errors", []))
+            if progress is not None:
+                progress(report.samples, total, line, stars)
     finally:
         writer.close()
         report.elapsed_s = time.perf_counter() - wall0

@@ -19,7 +19,8 @@ Threads. Acquisition runs in its own thread on the devices' clock, so a slow sol
 a trigger: per sample it moves the turntable when the plan says so, waits for the scheduled
 instant, triggers all cameras, reads the inclinometer ``tilt_reads`` times (averaged: the
 budget's reading noise is 0.001 deg a reading), the met sensor and the encoder while the
-exposures run, then collects the frames (:func:`hil.capture.read_devices`). The main thread solves and
+exposures run, then collects the frames (the loop of hil capture, :func:`hil.capture.acquire`;
+each sample is then checked for stuck sensors, failed devices reconnected). The main thread solves and
 logs; a writer thread encodes the PNG frames and appends the lines. With the twin's ``fast``
 clock the world's time moves only when acquisition waits, so a session runs as fast as the
 computer can; with ``realtime`` (and with real devices) it keeps the schedule, and the
@@ -59,7 +60,7 @@ from typing import Callable
 import numpy as np
 
 from drivers.base import DeviceSet
-from hil.capture import move_turntable, read_devices, reconnect
+from hil.capture import acquire, reconnect
 from hil.device import Device
 from field.recording import RECORDING, recording_files
 from hil.errors import HilError, SessionError, WriteError
@@ -306,41 +307,32 @@ class Acquisition(threading.Thread):
                     return False
 
     def _run(self) -> None:
-        clock = self.devices.clock
-        period = timedelta(seconds=1.0 / self.config.rate_hz)
-        current = None
-        t_next = clock.now() if self.t_start is None else max(clock.now(), self.t_start)
-        for j, angle in enumerate(self.angles):
-            k = self.first + j
-            if self.stop.is_set():
-                return
-            self.busy_with = k
-            move_errors: list[str] = []
-            if self.has_turntable and angle != current:
-                if move_turntable(self.devices.turntable, angle, move_errors, timeout_s=self.config.move_timeout_s):
-                    current = angle
-                else:  # move_turntable reconnected it
-                    self.reconnects[self.devices.turntable.name] += 1
-                t_next = max(t_next, clock.now())
-            if not self._wait_until(t_next):
-                return
-            line, frames, t_trig, centre, failed = read_devices(
-                self.devices, k, tilt_reads=self.config.tilt_reads, frame_timeout_s=self.config.frame_timeout_s)
-            lateness = (t_trig - t_next).total_seconds() * 1e3
-            errors = move_errors + line.get("errors", [])
-            for name in failed:
+        cfg = self.config
+        for got in acquire(self.devices, self.angles, period_s=1.0 / cfg.rate_hz,
+                           turntable=self.devices.turntable if self.has_turntable else None,
+                           tilt_reads=cfg.tilt_reads, frame_timeout_s=cfg.frame_timeout_s,
+                           move_timeout_s=cfg.move_timeout_s, first=self.first, t_start=self.t_start,
+                           wait_until=self._wait_until, stopped=self.stop.is_set, starting=self._starting):
+            line = got.line
+            if got.moved is False:  # move_turntable reconnected it
+                self.reconnects[self.devices.turntable.name] += 1
+            lateness = (got.t_trigger - got.t_scheduled).total_seconds() * 1e3
+            errors = line.get("errors", [])
+            for name in got.failed:
                 self._reconnect(name, errors)
             errors += self._stale(line)
             if errors:
                 line["errors"] = errors
-            line["plan_turntable_deg"] = angle
+            line["plan_turntable_deg"] = got.angle
             line["lateness_ms"] = round(lateness, 3)
             if self.truth_source is not None:
-                line["truth"] = self.truth_source.sample_truth(centre)
-            if not self._put(_Item(k, line, frames, lateness)):
+                line["truth"] = self.truth_source.sample_truth(got.centre)
+            if not self._put(_Item(got.index, line, got.frames, lateness)):
                 return
             self.busy_with = None
-            t_next = t_next + period
+
+    def _starting(self, index: int) -> None:
+        self.busy_with = index
 
     def _wait_until(self, t) -> bool:
         """Wait for the scheduled instant: a fast twin clock jumps there; a real-time clock is

@@ -2,8 +2,10 @@
 
 :func:`capture_session` talks to the head only through the interfaces of :mod:`drivers.base`
 (a :class:`drivers.base.DeviceSet`, passed in: this module imports no driver), so the same code
-records from the digital twin, from the wire-level emulators and from real hardware. Per sample, at ``period_s`` intervals of the
-devices' clock:
+records from the digital twin, from the wire-level emulators and from real hardware. Its loop,
+:func:`acquire`, is also the field runner's and the calibration capture's (they differ in what
+they do with each sample, and the calibration in its schedule). Per sample, at ``period_s``
+intervals of the devices' clock:
 
 1. (plan) move the turntable to the step's angle and wait for it to settle
    (:func:`move_turntable`, the field runner's move too: a failed move is recorded, the
@@ -164,6 +166,94 @@ def take_sample(devices, index: int, *, tilt_reads: int = 1, frame_timeout_s: fl
     return line, frames, centre
 
 
+@dataclass
+class Acquired:
+    """One step of :func:`acquire`: the step's index in ``angles`` and its plan angle, the
+    sample's index, how the step's move went (``None``: no move; True: got there; False:
+    failed, the messages are in ``move_errors`` and, when a sample was taken, also first in the
+    line's ``"errors"``), and what :func:`read_devices` returned; ``line`` is None for a step
+    spent on a failed move (``positions`` given). ``t_scheduled``: the instant the sample was
+    due on the devices' clock (the trigger is at or after it)."""
+
+    step: int
+    angle: float | None
+    index: int
+    moved: bool | None
+    move_errors: list[str]
+    t_scheduled: object
+    line: dict | None = None
+    frames: dict | None = None
+    t_trigger: object = None
+    centre: object = None
+    failed: list[str] = field(default_factory=list)
+
+
+def acquire(devices, angles, *, period_s: float, turntable=None, tilt_reads: int = 1, frame_timeout_s: float = 5.0,
+            move_timeout_s: float = 120.0, first: int = 0, t_start=None, wait_until=None, stopped=None,
+            starting=None, positions=None, dwell_s: float = 0.0):
+    """The acquisition loop of hil capture, the field runner and the calibration capture: per
+    step of ``angles`` (the plan angle of each sample, None: no move), move, wait for the
+    sample's instant, read the devices (:func:`read_devices`), and yield an :class:`Acquired`
+    to the caller, which writes or queues it. Samples are ``period_s`` apart on the devices'
+    clock from ``t_start`` (default: now); sample indices count from ``first``.
+
+    The move (:func:`move_turntable`, only with a ``turntable``): at each change of angle, and
+    again at the next step while it has not got there. Two schedules:
+
+    - ``positions`` None (a sample plan: hil capture, the field runner): after a move the
+      schedule goes on (from now if the move made it late); a step whose move failed still
+      reads the devices, with the move's messages first in its ``"errors"``.
+    - ``positions`` (one key per step, e.g. the calibration plan's position index: a new key
+      moves even to the same angle): after a move that got there, wait ``dwell_s`` and restart
+      the schedule at that instant; a step whose move failed reads nothing, it waits out its
+      period (the next step tries again) and is yielded with ``line`` None.
+
+    wait_until(t) -> bool waits for instant ``t`` (default: the clock's ``sleep_until``), False
+    ends the loop; stopped() -> bool is asked before each step (True ends the loop), then
+    starting(index) is told the index of the sample the step takes.
+    """
+    clock = devices.clock
+    if wait_until is None:
+        def wait_until(t):
+            clock.sleep_until(t)
+            return True
+    period = timedelta(seconds=period_s)
+    current = None
+    t_next = clock.now() if t_start is None else max(clock.now(), t_start)
+    index = first
+    for j, angle in enumerate(angles):
+        if stopped is not None and stopped():
+            return
+        if starting is not None:
+            starting(index)
+        key = angle if positions is None else positions[j]
+        moved, move_errors = None, []
+        if turntable is not None and angle is not None and key != current:
+            moved = move_turntable(turntable, angle, move_errors, timeout_s=move_timeout_s)
+            if moved:
+                current = key
+            if positions is None:
+                t_next = max(t_next, clock.now())
+            elif moved:
+                clock.sleep(dwell_s)
+                t_next = clock.now()
+            else:  # the step is spent on the failed move: no sample, the next step tries again
+                t_next = max(t_next, clock.now()) + period
+                yield Acquired(j, angle, index, moved, move_errors, t_next)
+                if not wait_until(t_next):
+                    return
+                continue
+        if not wait_until(t_next):
+            return
+        line, frames, t_trigger, centre, failed = read_devices(devices, index, tilt_reads=tilt_reads,
+                                                               frame_timeout_s=frame_timeout_s)
+        if move_errors:
+            line["errors"] = move_errors + line.get("errors", [])
+        yield Acquired(j, angle, index, moved, move_errors, t_next, line, frames, t_trigger, centre, failed)
+        index += 1
+        t_next = t_next + period
+
+
 def capture_session(devices, out, samples: int | None, plan: list[PlanStep] | None = None,
                     progress: Callable[[int, int, dict], None] | None = None, truth_source=None, *,
                     device: Device | None = None, device_file=None, site: dict | None = None,
@@ -191,30 +281,19 @@ def capture_session(devices, out, samples: int | None, plan: list[PlanStep] | No
                                                            "cameras": list(devices.cameras)}},
                            overwrite=overwrite, frame_workers=2)
     result = CaptureResult(Path(out), 0)
-    clock = devices.clock
-    current = None
     try:
-        t_next = clock.now()
-        for k, angle in enumerate(angles):
-            move_errors = []
-            if angle is not None and angle != current:
-                if move_turntable(devices.turntable, angle, move_errors, timeout_s=move_timeout_s):
-                    current = angle
-                t_next = max(t_next, clock.now())
-            clock.sleep_until(t_next)
-            line, frames, centre = take_sample(devices, k)
-            if move_errors:
-                line["errors"] = move_errors + line.get("errors", [])
-            if angle is not None:
-                line["plan_turntable_deg"] = angle
+        for got in acquire(devices, angles, period_s=period_s, turntable=devices.turntable,
+                           move_timeout_s=move_timeout_s):
+            k, line = got.index, got.line
+            if got.angle is not None:
+                line["plan_turntable_deg"] = got.angle
             if truth_source is not None:
-                line["truth"] = truth_source.sample_truth(centre)
-            writer.append(line, frames)
+                line["truth"] = truth_source.sample_truth(got.centre)
+            writer.append(line, got.frames)
             result.samples += 1
             result.errors.extend(f"sample {k}: {e}" for e in line.get("errors", []))
             if progress is not None:
                 progress(k + 1, len(angles), line)
-            t_next = t_next + timedelta(seconds=period_s)
     finally:
         writer.close()
         result.elapsed_s = time.perf_counter() - wall0
