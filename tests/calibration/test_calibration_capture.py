@@ -51,6 +51,20 @@ def test_capture_keeps_what_it_got_when_the_turntable_fails(tmp_path):
     assert {ln["plan_turntable_deg"] for ln in lines}.isdisjoint(rep.skipped_positions)
 
 
+def test_a_position_whose_every_move_fails_is_skipped(tmp_path):
+    """A turntable that never answers: each of a position's 2 frames is one move attempt (each
+    recorded, the turntable reconnected), then the position is skipped, not counted as missed
+    frames; nothing is written."""
+    twin = calibration_twin(seed=2, faults=Faults(timeout_every={"turntable": 1}))
+    plan = CalibrationPlan((0.0, 90.0), (2, 2), dwell_s=0.0, tilt_reads=1)
+    rep = capture_calibration(twin.devices(), plan, tmp_path / "s", device=twin.nominal, site=twin.site_info(),
+                              count_stars=False)
+    assert rep.samples == 0 and rep.skipped_positions == [0.0, 90.0] and rep.missed_frames == 0
+    assert sum("no answer" in e for e in rep.errors) == 4 and sum("reconnected" in e for e in rep.errors) == 4
+    assert rep.errors[-1] == "position 90 deg: position skipped (2 failed move(s))"
+    assert (tmp_path / "s" / "samples.jsonl").read_text() == ""
+
+
 def test_weather_outside_the_plan_is_flagged_and_set_aside(tmp_path):
     """A plan allowing at most 10 % humidity (the twin's night has 60 %): every sample is flagged
     by the capture, kept on disk, and the fit sets it aside and says why."""

@@ -19,6 +19,7 @@ import time
 import pytest
 
 import field.runner as runner
+import hil.capture
 from field.recording import Recorder
 from field.runner import RunConfig
 from field.twin import field_twin, run_twin_session
@@ -83,7 +84,7 @@ def _signal_self(sig=signal.SIGINT, times=1):
 
 POINTS = {
     # (module or class, attribute): where in a sample's handling the signal lands
-    "acquisition": (runner, "read_devices"),
+    "acquisition": (hil.capture, "read_devices"),  # the acquisition loop's read (hil.capture.acquire)
     "solve": (Resolver, "solve"),
     "frame write": (runner, "write_png"),
     "fix write": (JsonLines, "write"),
