@@ -5,14 +5,17 @@ like :func:`hil.capture.capture_session`, and writes the same session folder (do
 :class:`hil.session.SessionWriter` (each line is on disk, frames first, when it returns, so an
 interrupted capture keeps everything before the interruption). Per position of the plan:
 
-1. move the turntable to the plan's angle and wait for it (a failed move is recorded and the
-   position skipped; the capture goes on);
+1. move the turntable to the plan's angle and wait for it, with the move of hil capture and the
+   field runner (:func:`hil.capture.move_turntable`): a failed move is recorded, the turntable
+   reconnected, and the move tried again one ``period_s`` later; each of the position's
+   ``frames`` is one attempt, so a frame spent on a failed move is not taken, and a position
+   whose every attempt failed is skipped (the capture goes on);
 2. wait ``dwell_s`` for the table and head to settle;
-3. ``frames`` times, ``period_s`` apart: trigger the cameras, read the inclinometer
+3. for the position's remaining frames, ``period_s`` apart: trigger the cameras, read the inclinometer
    ``tilt_reads`` times during the exposure (the line's ``tilt_deg`` is their mean, ``tilt_n``
    and ``tilt_sigma_deg`` say how many and its standard error: :class:`hil.sample.SampleLine`),
-   the weather and the encoder, collect the frames (:func:`hil.capture.take_sample`, the same
-   reading as hil capture and the field runner);
+   the weather and the encoder, collect the frames (steps 1-3 are :func:`hil.capture.acquire`,
+   the loop of hil capture and the field runner too, with its calibration schedule);
 4. count the stars in each frame (:func:`hil.centroid.extract_centroids`) for the live display
    and the line's ``"stars"`` (frames with none are counted in the report); flag the sample
    (``"calibration_flags"``, the fit sets it aside) when its weather is outside the plan's
@@ -36,8 +39,8 @@ from typing import Callable
 import numpy as np
 
 from calibration.plan import CalibrationPlan, check_plan
-from drivers.base import DeviceError, DeviceSet
-from hil.capture import take_sample
+from drivers.base import DeviceSet
+from hil.capture import acquire
 from hil.centroid import extract_centroids
 from hil.device import Device
 from hil.session import SessionWriter
@@ -49,7 +52,8 @@ ProgressFn = Callable[[int, int, dict, dict], None]
 class CaptureReport:
     """What a calibration capture did: folder, samples written, star counts per camera (one
     list per camera, one entry per sample), error messages, samples flagged for their weather,
-    frames with no stars, positions skipped (failed moves), wall time (s)."""
+    frames with no stars, positions skipped (every move failed), frames not taken at the other
+    positions (spent on a failed move), wall time (s)."""
 
     folder: Path
     samples: int = 0
@@ -58,6 +62,7 @@ class CaptureReport:
     flagged: int = 0
     empty_frames: int = 0
     skipped_positions: list[float] = field(default_factory=list)
+    missed_frames: int = 0
     elapsed_s: float = 0.0
 
     def summary(self) -> str:
@@ -70,6 +75,8 @@ class CaptureReport:
             text += f"; {self.empty_frames} frame(s) with no stars"
         if self.skipped_positions:
             text += f"; positions skipped: {', '.join(f'{a:g}' for a in self.skipped_positions)}"
+        if self.missed_frames:
+            text += f"; {self.missed_frames} frame(s) spent on failed moves"
         return text
 
 
@@ -104,43 +111,46 @@ def capture_calibration(devices: DeviceSet, plan: CalibrationPlan, out, *, devic
                                               "cameras": list(devices.cameras), "kind": "calibration"}},
                            overwrite=overwrite)
     report = CaptureReport(Path(out), stars={name: [] for name in devices.cameras})
-    clock = devices.clock
-    index = 0
     total = plan.total_frames
+    angles = [float(a) for a, n in zip(plan.positions, plan.frames) for _ in range(n)]
+    positions = [p for p, n in enumerate(plan.frames) for _ in range(n)]
+    failed = 0  # failed moves at this position
     try:
-        for angle, n_frames in zip(plan.positions, plan.frames):
-            try:
-                devices.turntable.move_to(angle, wait=True, timeout_s=move_timeout_s)
-            except DeviceError as exc:
-                report.errors.append(f"position {angle:g} deg: turntable: {exc} (position skipped)")
-                report.skipped_positions.append(angle)
-                total -= n_frames
+        for got in acquire(devices, angles, period_s=plan.period_s, turntable=devices.turntable,
+                           tilt_reads=plan.tilt_reads, move_timeout_s=move_timeout_s, positions=positions,
+                           dwell_s=plan.dwell_s):
+            angle, line, frames, index = got.angle, got.line, got.frames, got.index
+            if got.step == 0 or positions[got.step - 1] != positions[got.step]:
+                failed = 0
+            report.errors.extend(f"position {angle:g} deg: {e}" for e in got.move_errors)
+            if line is None:  # a frame spent on a failed move: the next frame tries again
+                failed += 1
+                total -= 1
+                n_frames = plan.frames[positions[got.step]]
+                report.missed_frames += 1
+                if failed == n_frames:  # every frame's move failed: the position is skipped
+                    report.missed_frames -= n_frames
+                    report.errors.append(f"position {angle:g} deg: position skipped ({n_frames} failed move(s))")
+                    report.skipped_positions.append(plan.positions[positions[got.step]])
                 continue
-            clock.sleep(plan.dwell_s)
-            t_next = clock.now()
-            for _ in range(n_frames):
-                clock.sleep_until(t_next)
-                line, frames, centre = take_sample(devices, index, tilt_reads=plan.tilt_reads)
-                line["plan_turntable_deg"] = float(angle)
-                stars = _count_stars(frames, max_stars) if count_stars else {}
-                if stars:
-                    line["stars"] = stars
-                flags = plan.weather.violations(line.get("met")) if line.get("met") is not None else []
-                report.empty_frames += sum(1 for k, v in stars.items() if v == 0 and frames.get(k) is not None)
-                if flags:
-                    line["calibration_flags"] = flags
-                    report.flagged += 1
-                if truth_source is not None:
-                    line["truth"] = truth_source.sample_truth(centre)
-                writer.append(line, frames)
-                report.samples += 1
-                for k, v in stars.items():
-                    report.stars[k].append(v)
-                report.errors.extend(f"sample {index}: {e}" for e in line.get("errors", []))
-                index += 1
-                if progress is not None:
-                    progress(report.samples, total, line, stars)
-                t_next = t_next + timedelta(seconds=plan.period_s)
+            line["plan_turntable_deg"] = angle
+            stars = _count_stars(frames, max_stars) if count_stars else {}
+            if stars:
+                line["stars"] = stars
+            flags = plan.weather.violations(line.get("met")) if line.get("met") is not None else []
+            report.empty_frames += sum(1 for k, v in stars.items() if v == 0 and frames.get(k) is not None)
+            if flags:
+                line["calibration_flags"] = flags
+                report.flagged += 1
+            if truth_source is not None:
+                line["truth"] = truth_source.sample_truth(got.centre)
+            writer.append(line, frames)
+            report.samples += 1
+            for k, v in stars.items():
+                report.stars[k].append(v)
+            report.errors.extend(f"sample {index}: {e}" for e in line.get("errors", []))
+            if progress is not None:
+                progress(report.samples, total, line, stars)
     finally:
         writer.close()
         report.elapsed_s = time.perf_counter() - wall0
