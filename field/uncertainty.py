@@ -26,8 +26,9 @@ Three kinds of error, added as covariances (docs/field.md, "The combined estimat
    s_N of the plumb lines about the position's mean, s_A of the azimuths of X_B at turntable 0)
    gives the mean's covariance ``C_p = diag(s_E^2, s_N^2) / n_p``, ``s_A^2 / n_p``, propagated
    as ``C_u = G C G^T``. With more equations than unknowns (2 P > 4) the positions' residuals
-   check C: what they disagree by beyond C and item 1's share is an error of each position's
-   own (field.plans._random_cov). The azimuth ``A0 = mean_p A0_p`` has
+   check C and item 1's share together (field.plans._residual_check: chi-square, dof, p); no
+   error of each position's own is added (over the twin's seeds that chi-square has the mean
+   of its dof). The azimuth ``A0 = mean_p A0_p`` has
    ``s_A^2 = sum_p s_A,p^2 / (n_p P^2)``.
 3. **The vertical's error turns the azimuth**: A is re-referred to the combined vertical, so
    ``d_A += tan(Phi) d_E`` (eq. 12's form), with the correlation it implies.
@@ -182,7 +183,8 @@ def star_pixels(fixes, cell_px: float = 16.0) -> dict:
     """{position key: {camera: (u, v, weight)}} of the stars the solved fixes used. ``fixes``:
     iterable of (plan turntable angle deg, the fix record's ``stars`` list). The uses are pooled
     in cells of ``cell_px`` (a star tracked over many fixes is one cell): u, v the cell's mean,
-    weight its number of uses, as the fixes weigh them."""
+    weight the sum over its uses of the solver's weight 1/sigma^2 (the star's ``sigma_arcsec``,
+    hil.solve's centroid error and model floor), or its number of uses for records without it."""
     from hil.plan import position_key
 
     pool: dict = {}
@@ -192,11 +194,12 @@ def star_pixels(fixes, cell_px: float = 16.0) -> dict:
             if st.get("used"):
                 cell = per.setdefault(st["camera"], {}).setdefault(
                     (round(float(st["u"]) / cell_px), round(float(st["v"]) / cell_px)), [])
-                cell.append((float(st["u"]), float(st["v"])))
+                sig = st.get("sigma_arcsec")
+                cell.append((float(st["u"]), float(st["v"]), 1.0 / sig ** 2 if sig else 1.0))
     out = {}
     for key, per in pool.items():
         for cam, cells in per.items():
-            uvw = np.array([(*np.mean(c, axis=0), len(c)) for c in cells.values()])
+            uvw = np.array([(*np.mean(np.asarray(c)[:, :2], axis=0), np.sum(np.asarray(c)[:, 2])) for c in cells.values()])
             out.setdefault(key, {})[cam] = (uvw[:, 0], uvw[:, 1], uvw[:, 2])
     return out
 

@@ -259,7 +259,7 @@ class Solver:
         r_mat, keep, res, b, sig = fit
         lat, lon, az = fr.level_from_attitude(r_mat)
         cov = self._angle_covariance(r_mat, b[keep], sig[keep], res[keep], ident.cameras[keep])
-        fix = self._fix(sample, utc_text, r_mat, lat, lon, az, cov, cents, ident, keep, res, height_m)
+        fix = self._fix(sample, utc_text, r_mat, lat, lon, az, cov, cents, ident, keep, res, height_m, sig)
         fix.mode = "tracking" if prior is not None and ident.mode == "tracking" else "lost-in-space"
         if attempt == "windows":
             fix.windows = self._windows
@@ -509,20 +509,21 @@ class Solver:
         h_inv = np.linalg.inv(g_all.sum(axis=0))
         return h_inv @ acc @ h_inv
 
-    def _fix(self, sample, utc, r_mat, lat, lon, az, cov, cents, ident, keep, res, height_m) -> Fix:
+    def _fix(self, sample, utc, r_mat, lat, lon, az, cov, cents, ident, keep, res, height_m, star_sig) -> Fix:
         cam_i, obs_i, cat_i = ident.cameras, ident.obs, ident.catalog
         lat_d, lon_d, az_d = math.degrees(lat), math.degrees(lon), math.degrees(az)
         sig = np.sqrt(np.maximum(np.diag(cov), 0.0)) / ARCSEC
         xi, eta = self.dov.at(lat_d, lon_d)
         glat, glon, gaz = astronomic_to_geodetic(lat_d, lon_d, az_d, xi, eta)
         stars = []
-        for c, k, j, ok, r in zip(cam_i, obs_i, cat_i, keep, res):
+        for c, k, j, ok, r, s in zip(cam_i, obs_i, cat_i, keep, res, star_sig):
             cent = cents[c]
             stars.append({
                 "camera": self.device.cameras[c].name,
                 "u": round(float(cent.u[k]), 3), "v": round(float(cent.v[k]), 3),
                 "hip": int(self.catalog.hip[j]), "mag": round(float(self.catalog.mag[j]), 2),
-                "residual_arcsec": round(float(r / ARCSEC), 3), "used": bool(ok),
+                "residual_arcsec": round(float(r / ARCSEC), 3), "sigma_arcsec": round(float(s / ARCSEC), 3),
+                "used": bool(ok),
             })
         used = res[keep]
         return Fix(
