@@ -13,7 +13,9 @@ standard deviation should be 1 within the chi distribution's 2-sigma band
 north / azimuth) into the shares the twin's recorded draws explain, through the same response
 the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device,
 as the session.json ``truth.device`` records it, minus the device the session was solved with) and the refraction model
-error (``truth.session_draws``), and what is left beside the random part the fixes' scatter gives.
+error (``truth.session_draws``), and what is left beside the random part the fixes' scatter gives;
+last, the mean chi-square of the positions' residuals against the stated errors
+(``combined.uncertainty.residual_check``) and how many sessions it rejects at 5 %.
 
 ``--keep DIR`` keeps the sessions (DIR/sNN) and reuses those already there, so the table can be
 made again after a change of field/uncertainty.py without new sessions (the summary is made
@@ -46,7 +48,8 @@ def seed_list(text: str) -> list[int]:
 
 def run_seed(folder: Path, seed: int, samples: int, calibrated: bool) -> None:
     """One twin session of ``seed`` into ``folder`` (skipped when its fixes are there)."""
-    from field.runner import RunConfig, run_twin_session
+    from field.runner import RunConfig
+    from field.twin import run_twin_session
 
     if (folder / "fixes.jsonl").is_file() and (folder / "summary.json").is_file():
         return
@@ -94,7 +97,9 @@ def score(folder: Path) -> dict:
     dc = np.concatenate([camera_vector(t) - camera_vector(n) for t, n in zip(true.cameras, syst.device.cameras)])
     refr = float(session.truth["session_draws"]["refraction_error_arcsec"])
     rnd = comb["uncertainty"]["random_sigma_arcsec"]
+    check = comb["uncertainty"].get("residual_check") or {}
     return {"ratio": np.array([ne["lat"], ne["lon"], ne["azimuth0"]]), "err": err, "device": k[:, : dc.size] @ dc,
+            "chi2": (check.get("chi2", np.nan), check.get("dof", np.nan), check.get("p_value", np.nan)),
             "refraction": k[:, -1] * refr if k.shape[1] > dc.size else np.zeros(3),
             "random": np.array([rnd["east"], rnd["north"], rnd["azimuth0"]])}
 
@@ -137,8 +142,12 @@ def main(argv=None) -> int:
     print(f"{'':34s}{'east':>7s}{'north':>7s}{'azim.':>7s}")
     for label, v in (("true error", rms("err")), ("calibration (true - solved-with dev.)", rms("device")),
                      ("refraction model error", rms("refraction")), ("left after both", left),
-                     ("stated random part (scatter, excess)", rms("random"))):
+                     ("stated random part (fixes' scatter)", rms("random"))):
         print(f"{label:37s}" + "".join(f"{x:7.3f}" for x in v))
+    chi = np.array([r["chi2"] for r in rows], float)
+    if np.isfinite(chi[:, 0]).any():
+        print(f"\npositions' residual check (summary uncertainty.residual_check): chi2 mean {np.nanmean(chi[:, 0]):.2f} "
+              f"for {np.nanmean(chi[:, 1]):.0f} dof, p < 0.05 in {int(np.sum(chi[:, 2] < 0.05))} of {n} sessions")
     print(f"\nsessions in {root}")
     return 0 if ok else 1
 

@@ -293,6 +293,7 @@ class Combined:
     sigma: dict | None = None
     geodetic_sigma: dict | None = None
     systematics: dict | None = None
+    residual_check: dict | None = None
 
     def as_dict(self) -> dict:
         """JSON-ready summary (no per-fix arrays)."""
@@ -300,7 +301,8 @@ class Combined:
         if self.sigma is not None:
             out["astronomic"]["sigma"] = self.sigma
             out["geodetic"] = {**self.geodetic, "sigma": self.geodetic_sigma}
-            out["uncertainty"] = {"birge_ratio": self.birge_ratio, "systematics": self.systematics,
+            out["uncertainty"] = {"birge_ratio": self.birge_ratio, "residual_check": self.residual_check,
+                                  "systematics": self.systematics,
                                   "random_sigma_arcsec": dict(zip(("east", "north", "azimuth0"),
                                                                   np.sqrt(np.diag(self.random_cov)).tolist()))}
         return out
@@ -315,8 +317,8 @@ class Combined:
         pinv = None if self.design is None else np.linalg.pinv(self.design[0])
         k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv)
         self.shared = (k, s)  # what each shared source adds: field.summary.deflection_budget
-        # the positions' disagreement the shared sources explain is not an error of their own
-        self.random_cov = _random_cov(self.positions, self.design, e @ s @ e.T)[0]
+        self.random_cov = _random_cov(self.positions, self.design)[0]
+        self.residual_check = _residual_check(self.positions, self.design, e @ s @ e.T)
         cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
                                   self.azimuth0_deg, syst, self.bias_arcsec is not None, (k, s))
         self.sigma = sigma_dict(cov, self.lat_deg, self.lon_deg, height_m)
@@ -436,14 +438,14 @@ def _scatter_arcsec(up: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
     return _std(d @ e), _std(d @ n)
 
 
-def _random_cov(positions: list[PositionEstimate], design, shared=None) -> tuple[np.ndarray, float]:
+def _random_cov(positions: list[PositionEstimate], design) -> tuple[np.ndarray, float]:
     """The random covariance (3, 3, arcsec^2) of the combined (d_E, d_N, d_A) before the
-    systematics (field.uncertainty, item 1) and the Birge ratio of the positions' residuals
-    (NaN without spare equations). A position of one fix has no scatter: the largest of the
-    others' is taken for it (NaN when no position has two fixes). shared: (2 P, 2 P) covariance
-    (arcsec^2) of the positions' (E, N) means from the shared error sources
-    (:func:`field.uncertainty.combined_response`): the part of the residuals it explains is not
-    taken for an error of each position's own (it is not in the result: the caller adds it)."""
+    systematics (field.uncertainty, item 1): the fixes' scatter of each position's mean,
+    propagated through the least squares; and the Birge ratio of the positions' residuals
+    against that scatter alone (NaN without spare equations). A position of one fix has no
+    scatter: the largest of the others' is taken for it (NaN when no position has two fixes).
+    No error of each position's own is added: whether the positions agree within the scatter
+    and the shared sources together is :func:`_residual_check`'s (docs/field.md says why)."""
     sc = np.array([p.scatter_arcsec for p in positions], float)
     fill = np.nanmax(sc, axis=0) if np.isfinite(sc).any() else np.full(3, np.nan)
     sc = np.where(np.isfinite(sc), sc, fill)
@@ -461,15 +463,34 @@ def _random_cov(positions: list[PositionEstimate], design, shared=None) -> tuple
     dof = a.shape[0] - a.shape[1]
     if dof > 0 and np.all(np.diag(c) > 0):
         birge = float(math.sqrt(np.sum(resid ** 2 / np.diag(c)) / dof))
-        # what the positions disagree by beyond their fixes' scatter: an error of each position's
-        # own (method of moments, E[r.r] = tr((I - H)(C + tau^2 I)), tr(I - H) = dof), inflated
-        # by the Student factor dof / (dof - 2) for a variance estimated from dof residuals
-        leave = np.eye(a.shape[0]) - a @ g
-        known = c if shared is None else c + shared
-        tau2 = max(0.0, (float(resid @ resid) - float(np.trace(leave @ known))) / dof)
-        c = c + np.eye(a.shape[0]) * tau2 * (dof / (dof - 2.0) if dof > 2 else 3.0)
     cov[:2, :2] = (g @ c @ g.T)[:2, :2]
     return cov, birge
+
+
+def _residual_check(positions: list[PositionEstimate], design, shared) -> dict | None:
+    """Do the positions agree as the stated errors say? The chi-square of the least squares'
+    residuals r (arcsec, E / N per position) against their predicted covariance
+    ``(I - H) (C + shared) (I - H)^T`` (H = A (A^T A)^-1 A^T; C the positions' means from the
+    fixes' scatter, shared (2 P, 2 P) the shared sources' part,
+    :func:`field.uncertainty.combined_response`), its degrees of freedom 2 P - 4 and the
+    probability of a chi-square at least as large (the upper tail, exact for the even dof).
+    None without spare equations. A small probability says the stated sources do not explain
+    the positions' disagreement: an error of each position's own that the sigma does not hold."""
+    if design is None:
+        return None
+    a, resid = design
+    dof = a.shape[0] - a.shape[1]
+    sc = np.array([p.scatter_arcsec[:2] for p in positions], float)
+    n = np.array([max(p.n, 1) for p in positions], float)
+    c = np.diag((sc ** 2 / n[:, None]).reshape(-1))
+    if dof <= 0 or not np.all(np.isfinite(c)):
+        return None
+    leave = np.eye(a.shape[0]) - a @ np.linalg.pinv(a)
+    k = leave @ (c + shared) @ leave.T
+    chi2 = float(resid @ np.linalg.pinv(k, rcond=1e-9, hermitian=True) @ resid)
+    half = 0.5 * chi2   # upper tail of chi-square with an even dof: e^-x sum_{j < dof/2} x^j / j!
+    p_value = math.exp(-half) * sum(half ** j / math.factorial(j) for j in range(dof // 2))
+    return {"chi2": chi2, "dof": int(dof), "p_value": p_value}
 
 
 def _solve_positions(ups, xs, ys) -> tuple[np.ndarray, np.ndarray | None, tuple | None]:

@@ -1,12 +1,12 @@
 """The combined estimate's stated 1-sigma is honest on fixes drawn from its own error model.
 
 Fixes of a four-position plan are made from a known plumb line and azimuth with an inclinometer
-bias (body-fixed, it turns with the table), a per-fix noise and an error of each position's own
-(what the positions' disagreement beyond their fixes' scatter measures). Over many draws the
-error divided by the stated sigma must have a standard deviation of 1: the sample standard
-deviation of N unit normals has a standard deviation of 1 / sqrt(2 (N - 1)), and the band is
-four of those (false alarm 6e-5; measured: 0.90, 0.98 without and 1.01, 1.13 with the
-per-position error, latitude and longitude, 300 draws).
+bias (body-fixed, it turns with the table) and a per-fix noise. Over many draws the error
+divided by the stated sigma must have a standard deviation of 1: the sample standard deviation
+of N unit normals has a standard deviation of 1 / sqrt(2 (N - 1)), and the band is four of those
+(false alarm 6e-5; measured: 1.04, 1.07, latitude and longitude, 300 draws). An error of each
+position's own is not in the sigma (docs/field.md: the twin's positions agree within the stated
+errors); the positions' residual check flags it.
 """
 
 import math
@@ -41,18 +41,29 @@ def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10, shared=
 
 
 @pytest.mark.parametrize("per_position", [0.0, 0.3])
-def test_combined_sigma_is_honest_on_its_error_model(per_position):
+def test_combined_sigma_is_honest_on_its_error_model_and_the_residual_check_flags_what_it_lacks(per_position):
+    """Without an error of each position's own the ratio's std is in the band and the residual
+    check's p < 0.05 in 5 % of the sessions (binomial, 4 sigma: 15 +- 15 of 300); with one of
+    0.3" per axis (the size of the per-fix noise's 0.32" in a position's mean) it rejects far
+    more (measured: 22 and 91 of 300)."""
     rng = np.random.default_rng(16)
     syst = Systematics(np.zeros((3, 3)), "none", 4.2, 0.5, (0.7, 0.7))
-    ratios = []
+    ratios, rejected = [], 0
     for _ in range(300):
         c = _session(rng, per_position=per_position)
         c.attach_sigma(syst)
         ratios.append([(c.lat_deg - LAT) * 3600.0 / c.sigma["lat_arcsec"],
                        (c.lon_deg - LON) * 3600.0 / c.sigma["lon_arcsec"]])
-    std = np.std(np.array(ratios), axis=0, ddof=1)
-    band = 4.0 / math.sqrt(2.0 * (len(ratios) - 1))
-    assert np.all(np.abs(std - 1.0) < band), std
+        rejected += c.residual_check["p_value"] < 0.05
+        assert c.residual_check["dof"] == 4
+    expected, spread = 0.05 * len(ratios), 4.0 * math.sqrt(len(ratios) * 0.05 * 0.95)
+    if per_position == 0.0:
+        std = np.std(np.array(ratios), axis=0, ddof=1)
+        band = 4.0 / math.sqrt(2.0 * (len(ratios) - 1))
+        assert np.all(np.abs(std - 1.0) < band), std
+        assert abs(rejected - expected) < spread, rejected
+    else:
+        assert rejected > expected + spread, rejected
 
 
 @pytest.mark.parametrize("lat", [-60.0, 0.0, 43.8, 80.0])
@@ -89,6 +100,41 @@ def test_linear_body_rotation_is_the_wahba_fit_of_the_moved_rays():
         assert jac @ dc == pytest.approx(want, rel=1e-3, abs=1e-4)
 
 
+def test_the_response_weighs_the_stars_as_the_solver_does():
+    """star_pixels weighs each star by the solver's 1/sigma^2 (its record's ``sigma_arcsec``; its
+    number of uses without it), and body_rotation_response with those weights is the weighted
+    SVD fit (hil.wahba.solve_svd) of the moved rays to the second order (bound as above). With
+    stars of 0.3-1.9" (the twin's range) the equal-weight response differs by far more
+    (measured: 1e-4" against 0.22", the margin asserted 100 x the bound)."""
+    from calibration.model import camera_vector, camera_with_vector
+    from field.uncertainty import body_rotation_response, budget_camera_cov, star_pixels
+    from hil.budget import load_budget
+    from hil.device import nominal_device
+    from hil.wahba import solve_svd
+
+    dev = nominal_device()
+    rng = np.random.default_rng(7)
+    stars = [{"camera": c.name, "u": float(rng.uniform(0, c.width - 1)), "v": float(rng.uniform(0, c.height - 1)),
+              "sigma_arcsec": float(rng.uniform(0.3, 1.9)), "used": True} for c in dev.cameras for _ in range(8)]
+    pix = star_pixels([(0.0, stars), (0.0, stars)])[0.0]
+    for cam in dev.cameras:
+        mine = [st for st in stars if st["camera"] == cam.name]
+        assert sorted(pix[cam.name][2]) == pytest.approx(sorted(2.0 / st["sigma_arcsec"] ** 2 for st in mine))
+    assert star_pixels([(0.0, [{k: v for k, v in stars[0].items() if k != "sigma_arcsec"}])])[0.0]["cam0"][2] == [1.0]
+    cov = budget_camera_cov(dev, load_budget(None))
+    jac = body_rotation_response(dev, cov, pix)
+    flat = body_rotation_response(dev, cov, {k: (u, v, np.ones(u.size)) for k, (u, v, _) in pix.items()})
+    dc = rng.multivariate_normal(np.zeros(len(cov)), cov)
+    moved = [camera_with_vector(c, camera_vector(c) + dc[10 * i: 10 * i + 10]) for i, c in enumerate(dev.cameras)]
+    seen = np.vstack([c.unproject_body(*pix[c.name][:2]) for c in dev.cameras])
+    real = np.vstack([m.unproject_body(*pix[c.name][:2]) for c, m in zip(dev.cameras, moved)])
+    q = solve_svd(seen, real, np.concatenate([pix[c.name][2] for c in dev.cameras]), refine=False)
+    w = 0.5 * np.array([q[2, 1] - q[1, 2], q[0, 2] - q[2, 0], q[1, 0] - q[0, 1]]) / ARCSEC
+    want = np.array([-w[1], w[0], w[2]])
+    assert jac @ dc == pytest.approx(want, rel=1e-3, abs=1e-4)
+    assert np.max(np.abs(flat @ dc - want)) > 100 * (1e-3 * np.max(np.abs(want)) + 1e-4)
+
+
 def _pixels(counts, rng, dev):
     """{camera: (u, v, weight)}: counts[i] stars spread over camera i's field."""
     return {c.name: (rng.uniform(0, c.width - 1, n), rng.uniform(0, c.height - 1, n), np.ones(n))
@@ -102,8 +148,8 @@ def test_combined_sigma_is_honest_when_the_calibration_acts_through_unequal_star
     the error does not turn with the table and is not taken out with the bias. Stated with
     those stars (star_pixels' form), the std of error / sigma over 300 draws is within the
     band of the module docstring; stated over the whole field (the same stars in every
-    position), the device's share is missed: the ratio leaves the band (measured: 1.00, 1.03
-    with, 1.5-1.9 without)."""
+    position), the device's share is missed: the ratio leaves the band (measured: 1.08, 1.08
+    with, 3.0, 1.6 without)."""
     from field.uncertainty import budget_camera_cov, combined_response
     from hil.budget import load_budget
     from hil.device import nominal_device
