@@ -552,6 +552,11 @@ def format_table(s: dict) -> str:
             u = c["uncertainty"]
             lines.append(f"  (fixes' scatter, Birge ratio {u['birge_ratio']:.2f}; calibration from the "
                          f"{u['systematics']['calibration_arcsec']['source']}; docs/field.md)")
+            rc = u.get("residual_check")
+            if rc:
+                lines.append(f"  positions' residuals against the stated errors: chi2 {rc['chi2']:.2f} for {rc['dof']} dof, "
+                             f"p = {rc['p_value']:.3f}" + ("  (they disagree beyond them: the sigma may be too small)"
+                                                           if rc["p_value"] < 0.05 else ""))
             for p in c["positions"]:
                 ps = p.get("sigma")
                 if ps:
