@@ -158,10 +158,25 @@ def rotation_angle(r1: np.ndarray, r2: np.ndarray | None = None):
 
 
 def small_rotation(omega: np.ndarray) -> np.ndarray:
-    """Rotation matrix ``exp([omega]x)`` for a rotation vector ``omega`` (radians), Rodrigues."""
+    """Rotation matrices ``exp([omega]x)`` (..., 3, 3) of rotation vectors ``omega`` (..., 3), radians.
+
+    The active rotation by ``|omega|`` about ``omega`` (Rodrigues); ``small_rotation(-phi)`` is the
+    *frame* rotation ``exp(-[phi]x)`` by ``|phi|`` about ``phi``. Leading axes broadcast; a row of NaN
+    gives a matrix of NaN. Built through the unit quaternion ``(e, s) = (omega sin(t/2) / t,
+    cos(t/2))``, ``t = |omega|``, as ``(s^2 - |e|^2) I + 2 e e^T + 2 s [e]x``: every term is a product of
+    components no larger than 1, so the error stays at a few ulp for any angle and is exact at 0
+    (``sin(t/2) / t`` is taken as 1/2 there).
+    """
     omega = np.asarray(omega, dtype=float)
-    theta = float(np.linalg.norm(omega))
-    k = np.array([[0.0, -omega[2], omega[1]], [omega[2], 0.0, -omega[0]], [-omega[1], omega[0], 0.0]])
-    if theta < 1e-12:
-        return np.eye(3) + k
-    return np.eye(3) + np.sin(theta) / theta * k + (1.0 - np.cos(theta)) / theta**2 * (k @ k)
+    angle = np.linalg.norm(omega, axis=-1)
+    half = 0.5 * angle
+    k = np.where(angle > 0.0, np.sin(half) / np.where(angle > 0.0, angle, 1.0), 0.5)
+    q = np.concatenate([omega * k[..., None], np.cos(half)[..., None]], -1)
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    e, s = q[..., :3], q[..., 3]
+    ex = np.zeros(e.shape + (3,))
+    ex[..., 0, 1], ex[..., 0, 2], ex[..., 1, 2] = -e[..., 2], e[..., 1], -e[..., 0]
+    ex[..., 1, 0], ex[..., 2, 0], ex[..., 2, 1] = e[..., 2], -e[..., 1], e[..., 0]
+    return ((s * s - np.sum(e * e, axis=-1))[..., None, None] * np.eye(3)
+            + 2.0 * e[..., :, None] * e[..., None, :]
+            + 2.0 * s[..., None, None] * ex)

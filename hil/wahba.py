@@ -328,15 +328,6 @@ def wahba_loss(a, obs, ref, weights=None) -> np.ndarray:
     return 0.5 * np.sum(w * np.sum(resid * resid, axis=-1), axis=-1)
 
 
-def _rotvec_to_matrix(phi: np.ndarray) -> np.ndarray:
-    """``exp(-[phi x])``: the frame rotation by ``|phi|`` radians about ``phi`` (stacks)."""
-    angle = np.linalg.norm(phi, axis=-1)
-    half = 0.5 * angle
-    # sin(half) / angle, written so that it is exact at angle = 0.
-    k = np.where(angle > 0.0, np.sin(half) / np.where(angle > 0.0, angle, 1.0), 0.5)
-    return quat_to_matrix(np.concatenate([phi * k[..., None], np.cos(half)[..., None]], -1))
-
-
 # ---------------------------------------------------------------------------------------------
 # Newton refinement on the loss
 # ---------------------------------------------------------------------------------------------
@@ -446,7 +437,7 @@ def _refine_kernel(a: np.ndarray, b: np.ndarray, r: np.ndarray, w: np.ndarray) -
     size = np.linalg.norm(step, axis=-1)
     for _ in range(_REFINE_ITER):
         ok = np.all(np.isfinite(step), axis=-1) & (size <= _REFINE_MAX_STEP_RAD)
-        trial = _rotvec_to_matrix(np.where(ok[:, None], step, 0.0)) @ a
+        trial = fr.small_rotation(np.where(ok[:, None], -step, 0.0)) @ a  # exp(-[step x])
         step_t = _newton_step(trial, b, r, w)
         size_t = np.linalg.norm(step_t, axis=-1)
         ok &= size_t < size

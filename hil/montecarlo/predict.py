@@ -34,7 +34,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import ellipe
 
-from hil.frames import perpendicular_basis
+from hil.frames import perpendicular_basis, small_rotation
 from hil.montecarlo import atmosphere, geometry as geo
 from hil.montecarlo.engine import (MonteCarloError, Scenario, Trials, deflection_data_error, draw_tilt, finish,
                                    observe, star_slots, streams)
@@ -164,20 +164,9 @@ def linear_chunk(scn: Scenario, seed_seq: np.random.SeedSequence, n: int) -> Tri
     good = counts >= scn.min_stars
     dtheta = np.full((q_n, 3), np.nan)
     dtheta[good] = -np.linalg.solve(h[good], torque[good][..., None])[..., 0]
-    r_sol = _small_rotation(dtheta) @ obs.r_eff
+    r_sol = small_rotation(-dtheta) @ obs.r_eff  # exp(-[dtheta x]), the frame rotation
     dov = deflection_data_error(scn, rngs["deflection"], n)
     return finish(scn, obs, r_sol, counts, dov, bias)
-
-
-def _small_rotation(dtheta: np.ndarray) -> np.ndarray:
-    """``exp(-[dtheta x])`` (Q,3,3), the frame rotation by |dtheta| about dtheta (Rodrigues)."""
-    angle = np.linalg.norm(dtheta, axis=-1)
-    k = dtheta / np.where(angle > 0, angle, 1.0)[:, None]
-    kx = np.zeros(dtheta.shape[:1] + (3, 3))
-    kx[:, 0, 1], kx[:, 0, 2], kx[:, 1, 2] = -k[:, 2], k[:, 1], -k[:, 0]
-    kx -= np.swapaxes(kx, 1, 2)
-    s, c = np.sin(angle)[:, None, None], np.cos(angle)[:, None, None]
-    return np.eye(3) - s * kx + (1.0 - c) * (kx @ kx)
 
 
 def linear_run(scn: Scenario, n_trials: int, seed: int = 0) -> Trials:

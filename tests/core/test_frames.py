@@ -104,3 +104,38 @@ def test_rotation_angle_of_stacks_near_0_and_pi():
     skew = np.stack([d[:, 2, 1] - d[:, 1, 2], d[:, 0, 2] - d[:, 2, 0], d[:, 1, 0] - d[:, 0, 1]], -1)
     ref = np.arctan2(np.sqrt((skew * skew).sum(-1)) / 2, (d[:, 0, 0] + d[:, 1, 1] + d[:, 2, 2] - 1) / 2)
     assert float(np.max(np.abs(got - ref))) <= 4 * np.finfo(float).eps
+
+
+def test_small_rotation_against_scipy_and_long_double():
+    """small_rotation is Rodrigues' exp([w]x) over stacks: against scipy's Rotation.from_rotvec
+    (active, the same convention) and a long-double Rodrigues, for angles near 0, near pi and
+    between. Each matrix entry is a sum of three products of unit-quaternion components, each
+    component a few roundings (sine, division, normalisation) from the exact one: a few ulp of
+    a unit-sized entry, 4 eps against long double (1e5 vectors gave 2.8 eps), and 8 eps
+    against scipy, which rounds its own quaternion route as well."""
+    from scipy.spatial.transform import Rotation
+
+    eps = np.finfo(float).eps
+    n = 3000
+    axes = fr.unit(RNG.normal(size=(n, 3)))
+    ang = np.concatenate([10.0 ** RNG.uniform(-12, -2, n // 3), np.pi - 10.0 ** RNG.uniform(-12, -2, n // 3),
+                          RNG.uniform(0.0, np.pi, n - 2 * (n // 3))])
+    w = axes * ang[:, None]
+    got = fr.small_rotation(w)
+    assert got.shape == (n, 3, 3)
+    assert np.abs(got - Rotation.from_rotvec(w).as_matrix()).max() <= 8 * eps
+    wl = w.astype(np.longdouble)
+    t = np.sqrt((wl * wl).sum(-1))
+    k = np.zeros((n, 3, 3), np.longdouble)
+    k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -wl[:, 2] / t, wl[:, 1] / t, -wl[:, 0] / t
+    k -= np.swapaxes(k, 1, 2)
+    ref = np.eye(3, dtype=np.longdouble) + np.sin(t)[:, None, None] * k + (1 - np.cos(t))[:, None, None] * (k @ k)
+    assert float(np.abs(got - ref).max()) <= 4 * eps
+    # leading axes broadcast, one vector gives one matrix, and the angle 0 is exact
+    stack = w[:24].reshape(2, 4, 3, 3)
+    assert np.array_equal(fr.small_rotation(stack), got[:24].reshape(2, 4, 3, 3, 3))
+    assert np.array_equal(fr.small_rotation(w[5]), got[5])
+    assert np.array_equal(fr.small_rotation(np.zeros(3)), np.eye(3))
+    # a row of NaN (a trial without a solution) stays NaN and does not spoil the others
+    mixed = fr.small_rotation(np.stack([w[0], np.full(3, np.nan)]))
+    assert np.array_equal(mixed[0], got[0]) and np.isnan(mixed[1]).all()
