@@ -21,7 +21,7 @@ from calibration.sky import SkyModel, star_obs
 from hil import frames as fr
 from hil.camera import Camera
 from hil.identify import identify_lost_in_space, load_index
-from hil.starfield import boresights_level, level_rays
+from hil.starfield import boresights_level, level_rays, predict_pixels
 from hil.starindex import index_max_sep_rad
 from hil.units import ARCSEC, DEG
 
@@ -92,7 +92,7 @@ def match_by_prediction(data: SessionData, sky: SkyModel, cams: list[Camera], at
             if near.size == 0:
                 continue
             enu = sky.observed_enu(s.jd, near, s.met)
-            u, v, front = cam.project_body(enu @ r_s.T)
+            u, v, front = predict_pixels(cam, enu, r_s.T)  # r_s: ENU -> body
             inside = front & cam.in_image(u, v, margin=-2.0)
             near, u, v = near[inside], u[inside], v[inside]
             if near.size == 0:

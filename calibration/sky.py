@@ -18,8 +18,9 @@ from hil import frames as fr
 from hil.apparent import ApparentSky
 from hil.catalog import load_catalog
 from hil.iers import EarthOrientation
-from hil.refraction import Met, apply_refraction
+from hil.refraction import Met
 from hil.solve import SolverOptions, blended_stars
+from hil.starfield import observed_level
 
 
 class SkyModel:
@@ -61,8 +62,8 @@ class SkyModel:
         rows = np.asarray(rows, dtype=int)
         if rows.size == 0:
             return np.zeros((0, 3))
-        v = self.apparent.itrs_unit(jd, site=self.site_rad, index=rows) @ self.r_itrs_enu.T
-        return apply_refraction(v, met, self.model)
+        return observed_level(self.apparent.itrs_unit(jd, site=self.site_rad, index=rows), self.r_itrs_enu, met,
+                              self.model)
 
 
 def star_obs(sky: SkyModel, s: FrameSet, cam: int, obs_idx: np.ndarray, rows: np.ndarray) -> StarObs:

@@ -294,7 +294,8 @@ class Recorder:
         if self.solver is None or fix.rotation is None:
             return {}
         from hil import frames as fr
-        from hil.refraction import Met, apply_refraction
+        from hil.refraction import Met
+        from hil.starfield import observed_level, predict_pixels
         from hil.timescale import as_utc_jd
 
         if self._hip_index is None:
@@ -308,14 +309,12 @@ class Recorder:
             r_b_a = fr.body_to_level(math.radians(tilt[0] - self.bias_deg[0]), math.radians(tilt[1] - self.bias_deg[1]))
             met = line["met"]
             weather = Met(met["temperature_c"], met["pressure_hpa"], met["humidity_pct"])
-            level = apply_refraction(ref @ fix.rotation.T, weather, self.solver.options.refraction_model)
-            body = level @ r_b_a
+            level = observed_level(ref, fix.rotation, weather, self.solver.options.refraction_model)
         except (KeyError, TypeError, ValueError):
             return {}
         out: dict[str, list] = {}
-        for s, b in zip(fix.stars, body):
-            cam = self.device.camera(s["camera"])
-            u, v, _ = cam.project_body(b[None, :])
+        for s, a in zip(fix.stars, level):
+            u, v, _ = predict_pixels(self.device.camera(s["camera"]), a, r_b_a)
             out.setdefault(s["camera"], []).append([float(u[0]), float(v[0])])
         return {k: np.array(v) for k, v in out.items()}
 

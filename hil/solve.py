@@ -38,8 +38,8 @@ from hil.errors import InputError
 from hil.iers import EarthOrientation, IERSRangeWarning
 from hil.identify import (CALIBRATION_SIGMA, Identification, gate_sigma, identify_lost_in_space, identify_tracking,
                           load_index)
-from hil.refraction import Met, apply_refraction
-from hil.starfield import boresights_level, level_rays
+from hil.refraction import Met
+from hil.starfield import boresights_level, level_rays, observed_level, predict_pixels
 from hil.starindex import index_max_sep_rad
 from hil.timescale import as_utc_jd
 from hil.units import ARCSEC
@@ -360,10 +360,10 @@ class Solver:
         order = self._tracking_order  # the stars to tracking_mag_limit, brightest first
         nears = [order[dots[order, j] > math.cos(cam.half_diagonal_rad + 0.01)] for j, (_, cam) in enumerate(cams)]
         allnear = np.concatenate(nears)
-        v_all = apply_refraction(ref[allnear] @ prior_r.T, met, self.options.refraction_model) @ r_b_a
+        v_all = observed_level(ref[allnear], prior_r, met, self.options.refraction_model)
         plans, lo = [], 0  # (camera index, predicted uv, which predictions are bright)
         for (k, cam), near in zip(cams, nears):
-            u, v, front = cam.project_body(v_all[lo:lo + near.size])
+            u, v, front = predict_pixels(cam, v_all[lo:lo + near.size], r_b_a)
             lo += near.size
             inside = np.nonzero(front & cam.in_image(u, v, margin=-radius_px))[0]
             inside = inside[: self.options.tracking_max_windows]  # the brightest predicted stars
