@@ -65,15 +65,26 @@ def distort(x, y, dist) -> tuple[np.ndarray, np.ndarray]:
     return xd, yd
 
 
-def undistort(xd, yd, dist, iterations: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """Invert :func:`distort` by Newton iterations on the 2x2 Jacobian (vectorised; stops when
-    every step is below 1e-15). ``dist`` as in :func:`distort`, or None for none."""
+def undistort(xd, yd, dist, iterations: int = 8, groups=None) -> tuple[np.ndarray, np.ndarray]:
+    """Invert :func:`distort` by Newton iterations on the 2x2 Jacobian (vectorised). ``dist`` as
+    in :func:`distort`, or None for none.
+
+    The iterations stop when every step is below 1e-15. With ``groups`` (integer labels >= 0, the
+    shape of the result, e.g. the camera of each pixel) that test is made group by group: a group's
+    rows stop together once all of its steps are below 1e-15, the others go on. One call with
+    ``groups`` then gives, bit for bit, what one call per group gives (a row whose own step is
+    already small still moves by about an ulp while the rest of its call converges, so a test per
+    row would not).
+    """
     xd = np.asarray(xd, dtype=float)
     yd = np.asarray(yd, dtype=float)
     if _no_distortion(dist):
         return xd.copy(), yd.copy()
     k1, k2, p1, p2, k3 = _terms(dist)
     x, y = xd.copy(), yd.copy()
+    if groups is not None:
+        groups = np.asarray(groups, dtype=int)
+        active = np.ones(groups.shape, dtype=bool)
     for _ in range(iterations):
         r2 = x * x + y * y
         radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
@@ -87,10 +98,19 @@ def undistort(xd, yd, dist, iterations: int = 8) -> tuple[np.ndarray, np.ndarray
         det = jxx * jyy - jxy * jyx
         dx = (jyy * fx - jxy * fy) / det
         dy = (jxx * fy - jyx * fx) / det
-        x = x - dx
-        y = y - dy
-        if np.all(np.abs(dx) + np.abs(dy) < 1e-15):
-            break
+        big = ~(np.abs(dx) + np.abs(dy) < 1e-15)
+        if groups is None:
+            x = x - dx
+            y = y - dy
+            if not np.any(big):
+                break
+        else:
+            x = np.where(active, x - dx, x)
+            y = np.where(active, y - dy, y)
+            running = np.bincount(groups[big & active], minlength=groups.max() + 1 if groups.size else 0) > 0
+            active = running[groups]
+            if not np.any(active):
+                break
     return x, y
 
 
@@ -112,11 +132,13 @@ def project(v_op, f_px, pp, dist=None) -> tuple[np.ndarray, np.ndarray, np.ndarr
     return f_px * x + cu, f_px * y + cv, front
 
 
-def unproject(u, v, f_px, pp, dist=None, iterations: int = 8) -> np.ndarray:
+def unproject(u, v, f_px, pp, dist=None, iterations: int = 8, groups=None) -> np.ndarray:
     """Pixel (u, v) (...) -> unit rays in the optical frame (..., 3) (paper eq. 2); arguments as
-    in :func:`project`."""
+    in :func:`project`, ``groups`` as in :func:`undistort` (the camera of each pixel, for the rays
+    of several cameras in one call)."""
     cu, cv = _pair(pp)
-    x, y = undistort((np.asarray(u, float) - cu) / f_px, (np.asarray(v, float) - cv) / f_px, dist, iterations)
+    x, y = undistort((np.asarray(u, float) - cu) / f_px, (np.asarray(v, float) - cv) / f_px, dist, iterations,
+                     groups)
     ray = np.stack([x, y, np.ones_like(x)], axis=-1)
     return ray / np.linalg.norm(ray, axis=-1, keepdims=True)
 
@@ -222,3 +244,20 @@ class Camera:
     def pixel_scale_arcsec(self) -> float:
         """Angular size of one pixel at the principal point (arcsec)."""
         return float(np.degrees(1.0 / self.f_px) * 3600.0)
+
+
+def unproject_cameras(cameras, which, u, v) -> np.ndarray:
+    """Unit rays in the body frame (N, 3) of pixels ``(u, v)`` (N,) seen by ``cameras[which]``
+    (``which`` (N,) camera indices): :func:`unproject` broadcast over the cameras' intrinsics in
+    one call, Newton stopping camera by camera, then each camera's mount (eq. 3). The same rays,
+    bit for bit, as :meth:`Camera.unproject_body` camera by camera."""
+    which = np.asarray(which, dtype=int)
+    f_px = np.array([c.f_px for c in cameras])[which]
+    pp = np.array([c.principal_point_px for c in cameras], dtype=float)[which]
+    dist = np.array([c.distortion for c in cameras], dtype=float)[which]
+    rays = unproject(u, v, f_px, pp, dist, groups=which)
+    out = np.empty(rays.shape)
+    for k, cam in enumerate(cameras):
+        sel = which == k
+        out[sel] = rays[sel] @ cam.body_to_optical
+    return out

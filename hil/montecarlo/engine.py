@@ -35,7 +35,7 @@ from dataclasses import dataclass, field, fields, replace
 import numpy as np
 
 from hil.budget import Budget
-from hil.camera import project
+from hil.camera import project, unproject_cameras
 from hil.device import Device, nominal_device
 from hil.dov import astronomic_to_geodetic_rad
 from hil.frames import perpendicular_basis
@@ -359,10 +359,7 @@ def simulate_chunk(scn: Scenario, seed_seq: np.random.SeedSequence, n: int) -> T
     if scn.on("centroid.noise"):
         duv = scn.budget.centroid_noise_px(rngs["centroid"], u.size)
         u, v = u + duv[:, 0], v + duv[:, 1]
-    v_body = np.empty((u.size, 3))
-    for c, k in enumerate(cams):
-        sel = cam == c
-        v_body[sel] = k.unproject_body(u[sel], v[sel])
+    v_body = unproject_cameras(cams, cam, u, v)
     v_body = calibration_error(scn, rngs["calibration"], v_body, fix, cam, q_n, obs.bore_body)
     tilt, bias = draw_tilt(scn, rngs["tilt"], rngs["bias"], n, q_n, obs.trial_of)
     r_b_a = geo.body_to_level_batch(tilt[:, 0] * DEG, tilt[:, 1] * DEG)  # true tilt (0, 0) + error

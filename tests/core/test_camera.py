@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 
-from hil.camera import Camera, project, unproject
+from hil.camera import Camera, project, undistort, unproject, unproject_cameras
 from hil.device import nominal_device
 
 RNG = np.random.default_rng(3)
@@ -91,3 +91,28 @@ def test_model_functions_broadcast_per_row_intrinsics():
     u0, v0, _ = project(v_op, f_px, pp)
     uz, vz, _ = project(v_op, f_px, pp, np.zeros((n, 5)))
     assert np.array_equal(u0, uz) and np.array_equal(v0, vz)
+
+
+def test_rays_of_several_cameras_in_one_call():
+    """unproject_cameras (the Monte Carlo's way back, all cameras in one call) gives each camera's
+    rays bit for bit as its own Camera.unproject_body, and through OpenCV's projectPoints (an
+    independent forward model) the rays land on their pixels within 1e-9 px, as for one camera.
+    A stop test per row would not be bit for bit: a row whose step is already below 1e-15 moves
+    by about an ulp while the other rows of its call converge; groups stop together."""
+    base = nominal_device().cameras
+    cams = [base[0].with_(distortion=DIST, principal_point_px=(505.2, 390.7)), base[1],
+            base[2].with_(distortion=(0.05, -0.3, 0.0, 0.0, 0.0), focal_length_mm=61.0, roll_deg=2.0)]
+    n = 3000
+    which = RNG.integers(0, 3, n)
+    u, v = RNG.uniform(-0.5, 1023.5, n), RNG.uniform(-0.5, 767.5, n)
+    rays = unproject_cameras(cams, which, u, v)
+    for k, cam in enumerate(cams):
+        sel = which == k
+        assert np.array_equal(rays[sel], cam.unproject_body(u[sel], v[sel]))
+        ref = _cv_project(cam, rays[sel] @ cam.body_to_optical.T)
+        assert np.abs(ref[:, 0] - u[sel]).max() < 1e-9 and np.abs(ref[:, 1] - v[sel]).max() < 1e-9
+    assert unproject_cameras(cams, np.zeros(0, int), np.zeros(0), np.zeros(0)).shape == (0, 3)
+    # without groups one call is one group: the same as before for every single-camera caller
+    xd, yd = RNG.uniform(-0.04, 0.04, 500), RNG.uniform(-0.03, 0.03, 500)
+    one = undistort(xd, yd, DIST)
+    assert all(np.array_equal(a, b) for a, b in zip(undistort(xd, yd, DIST, groups=np.zeros(500, int)), one))
