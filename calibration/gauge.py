@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from calibration.model import camera_from, camera_vector, rotvecs_to_matrices
+from calibration.model import camera_from, camera_vector
 from hil import frames as fr
 from hil.camera import Camera
 
@@ -70,7 +70,7 @@ def _rotation_to_z(n: np.ndarray) -> np.ndarray:
     if s < 1e-15:
         return np.eye(3)
     ang = math.atan2(s, n[2])
-    return rotvecs_to_matrices(axis / s * ang)[0]
+    return fr.small_rotation(axis / s * ang)
 
 
 def azimuth_deg(att: np.ndarray) -> np.ndarray:
@@ -183,16 +183,16 @@ def _tilt_gauge_from_bias(att: np.ndarray, gi: GaugeInputs) -> np.ndarray:
     g = np.zeros(3)
     w = gi.tilt_reads.astype(float)
     for _ in range(3):
-        rg = rotvecs_to_matrices(g)[0]
+        rg = fr.small_rotation(g)
         r0 = np.average(gi.tilt - tilts(rg @ att), axis=0, weights=w) - gi.nominal_bias
         jac = np.zeros((2, 2))
         for k in range(2):
             dg = g.copy()
             dg[k] += 1e-7
-            rk = np.average(gi.tilt - tilts(rotvecs_to_matrices(dg)[0] @ att), axis=0, weights=w) - gi.nominal_bias
+            rk = np.average(gi.tilt - tilts(fr.small_rotation(dg) @ att), axis=0, weights=w) - gi.nominal_bias
             jac[:, k] = (rk - r0) / 1e-7
         g[:2] -= np.linalg.solve(jac, r0)
-    return rotvecs_to_matrices(g)[0]
+    return fr.small_rotation(g)
 
 
 def centre_rays_optical(nominal, intr: np.ndarray) -> np.ndarray:
@@ -230,7 +230,7 @@ def cameras_in_camera_gauge(cameras, nominal) -> tuple[list[Camera], float]:
     for _ in range(3):
         psi = float(np.mean(centre_azimuths_rad(nominal, rays, m)))
         total += psi
-        h = rotvecs_to_matrices(np.array([0.0, 0.0, -psi]))[0]
+        h = fr.small_rotation(np.array([0.0, 0.0, -psi]))
         m = m @ h.T
     return [camera_from(n, p, mm) for n, p, mm in zip(nominal, intr, m)], total
 
@@ -262,7 +262,7 @@ def gauge_solution(mounts: np.ndarray, att: np.ndarray, gi: GaugeInputs, eps_a0_
         else:
             a0, a0_sig, n_pos = turntable_zero(a, gi)
             psi = -math.radians(wrap_deg(gi.reference_deg - (a0 + eps_a0_deg)))
-        h = rotvecs_to_matrices(np.array([0.0, 0.0, -psi]))[0]
+        h = fr.small_rotation(np.array([0.0, 0.0, -psi]))
         m = m @ h.T
         a = h[None] @ a
     a0, a0_sig, n_pos = turntable_zero(a, gi)

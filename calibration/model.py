@@ -57,7 +57,7 @@ from scipy.spatial.transform import Rotation
 from hil.camera import Camera
 from hil.camera import project as camera_project
 from hil.device import Device
-from hil.frames import body_to_camera, perpendicular_basis
+from hil.frames import body_to_camera, perpendicular_basis, small_rotation
 from hil.units import ARCSEC
 
 #: The intrinsic slots of every camera, in this order (distortion as OpenCV's k1, k2, p1, p2).
@@ -80,12 +80,6 @@ class ModelError(ValueError):
 
 
 # ------------------------------------------------------------------------------ rotations
-def rotvecs_to_matrices(w: np.ndarray) -> np.ndarray:
-    """Active rotation matrices (N,3,3) of rotation vectors w (N,3), radians (Rodrigues)."""
-    w = np.asarray(w, dtype=float).reshape(-1, 3)
-    return Rotation.from_rotvec(w).as_matrix()
-
-
 def matrix_to_rotvec(r: np.ndarray) -> np.ndarray:
     """Rotation vector (3,) or (N,3), radians, of an active rotation matrix (3,3) or (N,3,3)."""
     return Rotation.from_matrix(r).as_rotvec()
@@ -119,7 +113,7 @@ def regauge_mean_zero(mounts: np.ndarray, nominal: np.ndarray, attitudes: np.nda
     a = np.array(attitudes, dtype=float)
     for _ in range(iterations):
         omega = mount_rotvecs(m, nominal)
-        h = rotvecs_to_matrices(-omega.mean(axis=0))[0]  # Rot(omega'') = H Rot(omega)
+        h = small_rotation(-omega.mean(axis=0))  # Rot(omega'') = H Rot(omega)
         m = m @ h.T
         a = h[None] @ a
     return m, a
@@ -308,12 +302,12 @@ class CalibrationModel:
         """(C,3,3) R_B^op_i = Rot(phi_i)^T R_nom_i Rot(omega_i)^T, where phi_i (optical axes)
         turns the camera so that its principal-point offset from the start value moves no star
         at the image centre (module docstring, "principal point")."""
-        rot = rotvecs_to_matrices(self.omegas(x) * ARCSEC)
+        rot = small_rotation(self.omegas(x) * ARCSEC)
         mounts = self.r_nom @ np.transpose(rot, (0, 2, 1))
         intr = self.intrinsics(x)
         dc = intr[:, 1:3] - self.start_intrinsics[:, 1:3]
         phi = np.column_stack([-dc[:, 1] / intr[:, 0], dc[:, 0] / intr[:, 0], np.zeros(len(dc))])
-        return np.transpose(rotvecs_to_matrices(phi), (0, 2, 1)) @ mounts
+        return np.transpose(small_rotation(phi), (0, 2, 1)) @ mounts
 
     def etas(self, x: np.ndarray) -> np.ndarray:
         """(S,3) attitude offsets eta_s, arcsec."""
@@ -321,7 +315,7 @@ class CalibrationModel:
 
     def attitudes(self, x: np.ndarray) -> np.ndarray:
         """(S,3,3) R_ENU^B of every sample: Rot(eta_s)^T R0_s."""
-        rot = rotvecs_to_matrices(self.etas(x) * ARCSEC)
+        rot = small_rotation(self.etas(x) * ARCSEC)
         return np.transpose(rot, (0, 2, 1)) @ self.attitudes0
 
     def cameras(self, x: np.ndarray, mounts: np.ndarray | None = None) -> list[Camera]:

@@ -19,9 +19,10 @@ import pytest
 from calibration.fit import CalibrationError, FitOptions, InseparableBiasError, calibrate_session, fit_archive_path
 from calibration.gauge import GaugeInputs, cameras_in_camera_gauge, inclinometer_fit, turntable_axis
 from calibration.lsq import estimate_noise
-from calibration.model import StarObs, field_grid, model_error_arcsec, projection_sigma_arcsec, rotvecs_to_matrices
+from calibration.model import StarObs, field_grid, model_error_arcsec, projection_sigma_arcsec
 from calibration.session_data import read_session
 from hil.device import load_device
+from hil.frames import small_rotation
 from hil.session import Session, SessionWriter
 
 
@@ -44,8 +45,8 @@ def test_noise_model_axis_and_inclinometer_estimators_on_synthetic_data():
 
     n_b = np.array([2e-4, -1e-4, 1.0])
     n_b /= np.linalg.norm(n_b)
-    tilt_axis = rotvecs_to_matrices(np.cross([0, 0, 1.0], n_b) * 1.0)[0]  # a fixed body tilt
-    atts = np.array([rotvecs_to_matrices(n_b * t)[0].T @ tilt_axis for t in np.radians(np.arange(0, 360, 45))])
+    tilt_axis = small_rotation(np.cross([0, 0, 1.0], n_b) * 1.0)  # a fixed body tilt
+    atts = np.array([small_rotation(n_b * t).T @ tilt_axis for t in np.radians(np.arange(0, 360, 45))])
     n_e, nb_fit, cond = turntable_axis(atts)
     assert np.allclose(nb_fit, n_b, atol=1e-12) and cond > 0.1
     assert turntable_axis(atts[:1])[2] < 1e-10

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from calibration.model import (CalibrationModel, CameraStart, StarObs, camera_vector, model_error_arcsec,
-                               mount_angles_deg, project, rotvecs_to_matrices)
+                               mount_angles_deg, project)
 from hil.device import nominal_device
-from hil.frames import body_to_camera
+from hil.frames import body_to_camera, small_rotation
 
 
 def test_projection_agrees_with_the_camera_model():
@@ -21,7 +21,7 @@ def test_projection_agrees_with_the_camera_model():
                                         c.principal_point_px[1] + rng.uniform(-30, 30)),
                     distortion=tuple(rng.uniform(-0.5, 0.5, 5) * [1, 10, 1e-3, 1e-3, 0]),
                     azimuth_deg=c.azimuth_deg + rng.uniform(-1, 1)) for c in nom.cameras]
-    att = rotvecs_to_matrices(rng.normal(0, 0.3, (4, 3)))
+    att = small_rotation(rng.normal(0, 0.3, (4, 3)))
     k = 60
     cam_i, smp = rng.integers(0, 3, k), rng.integers(0, 4, k)
     bores = np.array([att[s].T @ cams[c].boresight_body for c, s in zip(cam_i, smp)])
