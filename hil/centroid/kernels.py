@@ -346,3 +346,41 @@ def local_maxima(img, idx, offsets, strict, keep):
                 win = False
                 break
         keep[t] = win
+
+
+
+@numba.njit(cache=True, nogil=True)
+def clipped_int_sums(flat, med, lo, quantum, ok, use_ok, s1, s2, n_keep):
+    """Clipped sums of tracking search boxes of 8/16-bit unsigned pixels
+    (hil.centroid.tracking._box_stats): for each row i of ``flat`` (N, S) with median med[i] and
+    15.87 % quantile lo[i], the kept pixels are the usable ones (``ok``, used if ``use_ok``)
+    strictly within 3 max(med - lo, quantum) of med; s1 = sum (x - med), s2 = sum (x - med)^2
+    over them (exact integer sums) and n_keep their count. Returns False (nothing filled) when
+    a box's 3 sigma does not fit the signed type of the pixels' width (the caller then uses
+    the float path)."""
+    n, size = flat.shape
+    top = np.iinfo(flat.dtype).max
+    limit = (top + 1) // 2
+    for i in range(n):
+        if not 3.0 * max(med[i] - lo[i], max(quantum[i], 1e-12)) < limit:
+            return False
+    for i in range(n):
+        m_i = int(med[i])
+        t_i = int(3.0 * max(med[i] - lo[i], max(quantum[i], 1e-12)))
+        lo_i = min(max(m_i - t_i + 1, 0), top)
+        hi_i = min(max(m_i + t_i - 1, 0), top)
+        a1 = 0
+        a2 = 0
+        k = 0
+        row = flat[i]
+        for j in range(size):
+            x = int(row[j])
+            if x >= lo_i and x <= hi_i and (not use_ok or ok[i, j]):
+                d = x - m_i
+                a1 += d
+                a2 += d * d
+                k += 1
+        s1[i] = a1
+        s2[i] = a2
+        n_keep[i] = k
+    return True

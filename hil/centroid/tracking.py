@@ -126,6 +126,9 @@ def _box_stats(raw: np.ndarray, valid: np.ndarray, full: np.ndarray, quantum: np
     s0 = np.maximum(med - lo, np.maximum(quantum, 1e-12))
     thr = 3.0 * s0  # an integer for integer frames (med, lo and the data step are)
     small = flat.dtype.kind == "u" and flat.dtype.itemsize <= 2
+    sums = _clipped_sums_compiled(flat, med, lo, quantum, ok) if small else None
+    if sums is not None:
+        return _box_finish(med, *sums, quantum, frame_of, n_frames)
     if small and np.all(thr < 2 ** (8 * flat.dtype.itemsize - 1)):
         # unsigned 8/16-bit: the kept pixels are the integers in (med - thr, med + thr); their
         # deviations fit the signed type of the same width, so the wrapped difference is exact
@@ -151,6 +154,26 @@ def _box_stats(raw: np.ndarray, valid: np.ndarray, full: np.ndarray, quantum: np
         s1 = d.sum(axis=1)
         s2 = np.einsum("nk,nk->n", d, d)
     n_keep = keep.view(np.uint8).sum(axis=1, dtype=np.int32)
+    return _box_finish(med, s1, s2, n_keep, quantum, frame_of, n_frames)
+
+
+def _clipped_sums_compiled(flat, med, lo, quantum, ok):
+    """(s1, s2, n_keep) of :func:`_box_stats`'s unsigned 8/16-bit path in one compiled pass
+    (:func:`hil.centroid.kernels.clipped_int_sums`; exact integer sums, so the same numbers), or
+    None when a box's 3 sigma is too wide for that path."""
+    from hil.centroid import kernels
+
+    n = flat.shape[0]
+    s1, s2, n_keep = np.empty(n), np.empty(n), np.empty(n, np.int32)
+    use_ok = ok is not None
+    if not kernels.clipped_int_sums(flat, med, lo, np.asarray(quantum, float),
+                                    ok if use_ok else np.ones((1, 1), bool), use_ok, s1, s2, n_keep):
+        return None
+    return s1, s2, n_keep
+
+
+def _box_finish(med, s1, s2, n_keep, quantum, frame_of, n_frames):
+    """Background and noise of :func:`_box_stats` from the median and the clipped sums."""
     k = np.maximum(n_keep, 2)
     mean = s1 / k
     ss = s2 - 2.0 * mean * s1 + n_keep * mean * mean  # sum (d - mean)^2 over the kept pixels
