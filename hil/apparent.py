@@ -222,6 +222,7 @@ class ApparentSky:
         self._c2t_utc: Optional[Tuple[float, float]] = None  # the last UTC's Earth rotation
         self._c2t = None
         self._c2t_warnings: list = []
+        self._columns = None  # (CIRS cache, index, its columns) of :meth:`cirs_columns`
 
     def __len__(self) -> int:
         return self.ra.size
@@ -270,6 +271,18 @@ class ApparentSky:
             self._cache_tt, self._cache_cirs, self._cache_ctx = tt, cirs, ctx
             self._cache_utc = tuple(float(x) for x in as_utc_jd(jd_utc))
         return self._cache_cirs
+
+    def cirs_columns(self, jd_utc, index: np.ndarray) -> np.ndarray:
+        """``cirs_unit(jd_utc)[index].T`` as a C-ordered (3, M) array (read-only; products with it
+        are contiguous rows of M), kept while the CIRS cache and ``index`` (the same array object,
+        e.g. a solver's fixed selection of stars) stay the same."""
+        cirs = self.cirs_unit(jd_utc)
+        kept = self._columns
+        if kept is None or kept[0] is not cirs or kept[1] is not index:
+            cols = np.ascontiguousarray(cirs[index].T)
+            cols.setflags(write=False)
+            self._columns = kept = (cirs, index, cols)
+        return kept[2]
 
     @property
     def cache_anchor(self) -> Optional[Tuple[float, float]]:

@@ -229,7 +229,7 @@ class Solver:
         for attempt in ("windows", "frames") if windowed else ("frames",):
             t = time.perf_counter()
             if attempt == "windows":
-                cents = self._centroids_near(frames, ref, prior_r, r_b_a, met_obj, self._window_px(prior))
+                cents = self._centroids_near(frames, ref, prior_r, r_b_a, met_obj, self._window_px(prior), jd)
                 if cents is None:
                     continue
             else:
@@ -350,15 +350,16 @@ class Solver:
         f = max(c.f_px for c in self.device.cameras)
         return 3.0 * math.radians(prior.sigma_deg) * f + self.options.tracking_radius_px
 
-    def _centroids_near(self, frames, ref, prior_r, r_b_a, met, radius_px) -> list[Centroids] | None:
+    def _centroids_near(self, frames, ref, prior_r, r_b_a, met, radius_px, jd) -> list[Centroids] | None:
         """Tracking: measure stars only in windows about the catalogue stars predicted by the
         prior (refraction applied to the prediction), all cameras' windows in one batched fit.
-        None if fewer than two stars are found or most bright predicted stars are missing."""
+        None if fewer than two stars are found or most bright predicted stars are missing.
+        ``ref``: the geocentric ITRS directions at UTC ``jd`` (``self.sky.itrs_unit(jd)``)."""
         cams = [(k, cam) for k, (cam, img) in enumerate(zip(self.device.cameras, frames)) if img is not None]
         bores = np.array([r_b_a @ cam.boresight_body for _, cam in cams])  # level frame (C, 3)
-        dots = ref @ (prior_r.T @ bores.T)  # (N, C): cosine of each star's angle to each boresight
         order = self._tracking_order  # the stars to tracking_mag_limit, brightest first
-        nears = [order[dots[order, j] > math.cos(cam.half_diagonal_rad + 0.01)] for j, (_, cam) in enumerate(cams)]
+        dots = self._tracking_cosines(jd, prior_r.T @ bores.T)  # (C, len(order))
+        nears = [order[dots[j] > math.cos(cam.half_diagonal_rad + 0.01)] for j, (_, cam) in enumerate(cams)]
         allnear = np.concatenate(nears)
         v_all = apply_refraction(ref[allnear] @ prior_r.T, met, self.options.refraction_model) @ r_b_a
         plans, lo = [], 0  # (camera index, predicted uv, which predictions are bright)
@@ -385,6 +386,16 @@ class Solver:
         if bright_predicted >= 2 and bright_found < 0.5 * bright_predicted:
             return None
         return out
+
+    def _tracking_cosines(self, jd, m) -> np.ndarray:
+        """Cosines (C, len(order)) of the tracking order's stars to the C directions ``m`` (3, C)
+        (level-frame boresights taken to the ITRS), from the cached CIRS directions of that order
+        (``ref = cirs @ R_c2t^T``, so ``ref @ m = cirs @ (R_c2t^T m)``): one product of contiguous
+        rows instead of the whole catalogue's and three strided gathers. The cosines can differ
+        from ``ref @ m`` in the last bit, which only matters for a star at the 0.01-rad margin
+        beyond a frame's corner, where no window is placed."""
+        c2t = self.sky.cirs_to_itrs(jd)
+        return np.ascontiguousarray((c2t.T @ m).T) @ self.sky.cirs_columns(jd, self._tracking_order)
 
     def _centroids(self, frames) -> list[Centroids]:
         """Full-frame centroids of every camera (one batched fit for all frames)."""

@@ -245,6 +245,22 @@ def test_index_selects_the_same_vectors(sample, eop):
     np.testing.assert_allclose(np.linalg.norm(full, axis=1), 1.0, atol=1e-15)
 
 
+def test_cirs_columns_follow_the_cache(sample, eop):
+    """The kept columns of a selection are the cached CIRS rows, refreshed with the cache."""
+    _, ra, dec, plx, pmra, pmdec, _ = sample.T
+    sky = ApparentSky(ra, dec, pmra, pmdec, plx, eop)
+    idx = np.array([7, 2, 40, 11])
+    utc = (2461389.5, 0.25)
+    cols = sky.cirs_columns(utc, idx)
+    np.testing.assert_array_equal(cols, sky.cirs_unit(utc)[idx].T)
+    assert cols.flags.c_contiguous and not cols.flags.writeable
+    assert sky.cirs_columns(utc, idx) is cols  # kept while the cache and the selection stay
+    assert sky.cirs_columns(utc, idx.copy()) is not cols  # another selection object
+    later = (utc[0], utc[1] + 2.0 * REUSE_TOLERANCE_S / 86400.0)
+    np.testing.assert_array_equal(sky.cirs_columns(later, idx), sky.cirs_unit(later)[idx].T)
+    assert not np.array_equal(sky.cirs_columns(later, idx), cols)
+
+
 def test_bad_inputs_raise(sample):
     _, ra, dec, plx, pmra, pmdec, _ = sample.T
     with pytest.raises(CatalogueError, match="dec_rad has"):
