@@ -384,3 +384,39 @@ def clipped_int_sums(flat, med, lo, quantum, ok, use_ok, s1, s2, n_keep):
         s2[i] = a2
         n_keep[i] = k
     return True
+
+
+@numba.njit(cache=True, nogil=True)
+def box_maxima(sm, rim, bg, noise, loose, knorm, usable, half, cr, cc, u, v, r2, threshold,
+               ib, dy, dx, sig):
+    """Candidates of the smoothed search boxes sm (N, M, M) (hil.centroid.tracking.
+    _track_candidates): pixels at least ``rim`` from a box's edge above bg + loose * noise,
+    usable (``usable`` (N, S, S), box half-size ``half``), within r2 (px^2) of the prediction
+    (u, v) (box centre (cc, cr)), of significance (sm - bg) / (knorm noise) above
+    ``threshold`` and >= their 8 neighbours; box, row and column offsets from the box centre
+    and significance into ib, dy, dx, sig in row-major order of the stack. Returns their
+    number."""
+    n, m, _ = sm.shape
+    c0 = m // 2
+    k = 0
+    for i in range(n):
+        lim = bg[i] + loose * noise[i]
+        den = knorm * noise[i]
+        for y in range(rim, m - rim):
+            for x in range(rim, m - rim):
+                val = sm[i, y, x]
+                if not val > lim:
+                    continue
+                s = (val - bg[i]) / den
+                ry, rx = y - c0, x - c0
+                d2 = (float(cc[i] + rx) - u[i]) ** 2 + (float(cr[i] + ry) - v[i]) ** 2
+                if not (usable[i, half + ry, half + rx] and d2 <= r2 and s > threshold):
+                    continue
+                if not (val >= sm[i, y, x + 1] and val >= sm[i, y + 1, x]
+                        and val >= sm[i, y + 1, x + 1] and val >= sm[i, y + 1, x - 1]
+                        and val >= sm[i, y, x - 1] and val >= sm[i, y - 1, x]
+                        and val >= sm[i, y - 1, x - 1] and val >= sm[i, y - 1, x + 1]):
+                    continue
+                ib[k], dy[k], dx[k], sig[k] = i, ry, rx, s
+                k += 1
+    return k

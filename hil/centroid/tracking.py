@@ -23,7 +23,7 @@ from hil.centroid.frame import (
     _packing_sample,
     _saturation_and_quantum,
 )
-from hil.centroid.detect import R_MIN_HOT, _OFFSETS_8, _kernel, _kernel_norm
+from hil.centroid.detect import R_MIN_HOT, _kernel, _kernel_norm
 from hil.centroid.psf_fit import _RHO_TABLE, _Windows
 from hil.centroid.measure import (
     _Cands,
@@ -272,29 +272,24 @@ def _track_candidates(box: _Search, uv: np.ndarray, radius_px: float, sigma_f: f
     and 4-neighbour mean above ``bg`` (ADU) for the hot-pixel test.
 
     The significance is (smoothed - bg) / (noise sqrt(sum K^2)) of the box with unusable pixels
-    set to 0; a maximum is >= its 8 neighbours."""
+    set to 0; a maximum is >= its 8 neighbours (the search: :func:`hil.centroid.kernels.box_maxima`,
+    one compiled pass over the smoothed boxes)."""
     reach = int(np.ceil(radius_px))
     k1 = _kernel(sigma_f)
     knorm = _kernel_norm(sigma_f)
     sm, e = _smooth_boxes(box, k1, reach + 1)  # valid: the search square and a 1-px rim
-    m = sm.shape[1]
-    loose = bg[:, None, None] + (sigma_threshold * knorm * (1.0 - 1e-9)) * noise[:, None, None]
-    above = sm > loose
+    from hil.centroid import kernels
+
     rim = e + 1  # outside the search square: no candidates
-    above[:, :rim] = above[:, m - rim:] = above[:, :, :rim] = above[:, :, m - rim:] = False
-    flat = sm.reshape(-1)
-    at = np.flatnonzero(above)
-    ib, rest = np.divmod(at, m * m)
-    dy, dx = rest // m - m // 2, rest % m - m // 2
+    size = sm.size
+    ib, dy, dx = np.empty(size, np.int64), np.empty(size, np.int64), np.empty(size, np.int64)
+    sig = np.empty(size)
+    k = kernels.box_maxima(sm, rim, bg, noise, sigma_threshold * knorm * (1.0 - 1e-9), knorm,
+                           box.usable, box.half, box.cr, box.cc, np.ascontiguousarray(uv[:, 0]),
+                           np.ascontiguousarray(uv[:, 1]), float(radius_px) ** 2,
+                           float(sigma_threshold), ib, dy, dx, sig)
+    ib, dy, dx, sig = ib[:k], dy[:k], dx[:k], sig[:k]
     h = box.half
-    val = flat[at]
-    sig = (val - bg[ib]) / (knorm * noise[ib])
-    dist2 = ((box.cc[ib] + dx).astype(float) - uv[ib, 0]) ** 2 + \
-        ((box.cr[ib] + dy).astype(float) - uv[ib, 1]) ** 2
-    cand = box.usable[ib, h + dy, h + dx] & (dist2 <= radius_px ** 2) & (sig > sigma_threshold)
-    for dr, dc in _OFFSETS_8:
-        cand &= val >= flat[at + (dr * m + dc)]
-    ib, dy, dx, sig = ib[cand], dy[cand], dx[cand], sig[cand]
     raw = box.raw
     by, bx = h + dy, h + dx
     peak = raw[ib, by, bx].astype(np.float64) - bg[ib]
