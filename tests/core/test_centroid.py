@@ -688,6 +688,34 @@ def _sampled_and_full(frame):
             (p.sat, p.quantum, p.level["status"], p.level["saturated_fraction"]))
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint8])
+def test_box_stats_compiled_sums_equal_the_numpy_path(dtype, monkeypatch):
+    """The compiled clipped sums of the search boxes (8/16-bit unsigned) give the same
+    background and noise, bit for bit, as the numpy path: full boxes, boxes with unusable
+    pixels, an empty one, stars and clipped pixels in them, two data steps."""
+    rng = np.random.default_rng(8)
+    top = np.iinfo(dtype).max
+    n, s = 12, 21
+    raw = rng.normal(0.3 * top, 0.02 * top, (n, s, s))
+    raw[rng.random((n, s, s)) < 0.03] = top  # stars and clipped pixels
+    raw = np.clip(np.round(raw), 0, top).astype(dtype)
+    valid = np.ones((n, s, s), bool)
+    valid[3, :, :8] = False
+    valid[5, :4] = False
+    valid[7] = False  # an empty box
+    full = valid.all(axis=(1, 2))
+    quantum = np.where(np.arange(n) % 2, 1.0, 16.0)
+    frame_of = np.arange(n) % 3
+    used, compiled = [], tracking._clipped_sums_compiled
+    monkeypatch.setattr(tracking, "_clipped_sums_compiled", lambda *a: used.append(compiled(*a)) or used[-1])
+    got = tracking._box_stats(raw, valid, full, quantum, frame_of, 3)
+    assert used and used[0] is not None  # the compiled path was taken
+    monkeypatch.setattr(tracking, "_clipped_sums_compiled", lambda *a: None)
+    want = tracking._box_stats(raw, valid, full, quantum, frame_of, 3)
+    for g, w in zip(got, want):
+        np.testing.assert_array_equal(g, w)
+
+
 def test_tracking_frame_values_from_the_sample():
     """Saturation level, data step and status in tracking mode (from the sample frame[::7, ::5])
     equal those of the full-frame passes on 16-bit, 12-bit-in-16, uint8 and float frames, blank
