@@ -420,3 +420,30 @@ def box_maxima(sm, rim, bg, noise, loose, knorm, usable, half, cr, cc, u, v, r2,
                 ib[k], dy[k], dx[k], sig[k] = i, ry, rx, s
                 k += 1
     return k
+
+
+@numba.njit(cache=True, nogil=True)
+def gather_boxes(a, rows, cols, half, raw, inside):
+    """Boxes of half-size ``half`` px about pixels (rows, cols) (N,) of frame ``a`` into raw
+    (N, S, S), indices clipped to the frame; ``inside`` (N, S, S): the pixel is in the frame and
+    its box has at least 4 half such pixels (else the whole box is unusable). Returns each box's
+    number of pixels in the frame (hil.centroid.tracking._gather_boxes)."""
+    h, w = a.shape
+    s = 2 * half + 1
+    count = np.empty(rows.size, np.int64)
+    for i in range(rows.size):
+        k = 0
+        for y in range(s):
+            yy = rows[i] - half + y
+            yin = yy >= 0 and yy < h
+            yc = min(max(yy, 0), h - 1)
+            for x in range(s):
+                xx = cols[i] - half + x
+                raw[i, y, x] = a[yc, min(max(xx, 0), w - 1)]
+                inn = yin and xx >= 0 and xx < w
+                inside[i, y, x] = inn
+                k += inn
+        count[i] = k
+        if k < 4 * half:
+            inside[i] = False
+    return count

@@ -226,43 +226,27 @@ class _Search:
 
 def _gather_boxes(tracks: list[_TrackFrame], half: int) -> _Search:
     """Boxes of half-size ``half`` px about the rounded predictions of every frame; a box with
-    fewer than 4 half usable pixels (mostly off the frame) is unusable as a whole. Boxes inside
-    the frame are copied from a sliding-window view (whole rows at a time), the others pixel by
-    pixel with their indices clipped to the frame."""
+    fewer than 4 half usable pixels (mostly off the frame) is unusable as a whole. One compiled
+    copy per frame (:func:`hil.centroid.kernels.gather_boxes`), indices clipped to the frame."""
+    from hil.centroid import kernels
+
     n = sum(t.uv.shape[0] for t in tracks)
     s = 2 * half + 1
     dtype = np.result_type(*[t.a.dtype for t in tracks])
     raw = np.empty((n, s, s), dtype)
-    inside = np.ones((n, s, s), bool)
-    off = np.arange(-half, half + 1)
+    inside = np.empty((n, s, s), bool)
     cr = np.round(np.concatenate([t.uv[:, 1] for t in tracks])).astype(np.int64)
     cc = np.round(np.concatenate([t.uv[:, 0] for t in tracks])).astype(np.int64)
     frame_of = np.concatenate([np.full(t.uv.shape[0], k) for k, t in enumerate(tracks)])
     pred = np.concatenate([np.arange(t.uv.shape[0]) for t in tracks])
-    lo, edge_boxes = 0, []
+    count = np.empty(n, np.int64)
+    lo = 0
     for t in tracks:
         hi = lo + t.uv.shape[0]
-        h, w = t.a.shape
-        r, c = cr[lo:hi], cc[lo:hi]
-        within = (r >= half) & (r < h - half) & (c >= half) & (c < w - half)
-        if within.any():
-            view = np.lib.stride_tricks.sliding_window_view(t.a, (s, s))
-            raw[lo:hi][within] = view[r[within] - half, c[within] - half]
-        edge = np.nonzero(~within)[0]
-        if edge.size:
-            edge_boxes.append(lo + edge)
-            ys, xs = r[edge, None] + off, c[edge, None] + off
-            inside[lo + edge] = (((ys >= 0) & (ys < h))[:, :, None]
-                                 & ((xs >= 0) & (xs < w))[:, None, :])
-            yc, xc = np.minimum(np.maximum(ys, 0), h - 1), np.minimum(np.maximum(xs, 0), w - 1)
-            raw[lo + edge] = t.a[yc[:, :, None], xc[:, None, :]]
+        a = t.a if t.a.dtype == dtype else t.a.astype(dtype)
+        count[lo:hi] = kernels.gather_boxes(a, cr[lo:hi], cc[lo:hi], half, raw[lo:hi], inside[lo:hi])
         lo = hi
-    full = np.ones(n, bool)
-    if edge_boxes:
-        edge_boxes = np.concatenate(edge_boxes)
-        inside[edge_boxes] &= (inside[edge_boxes].sum(axis=(1, 2)) >= 4 * half)[:, None, None]
-        full[edge_boxes] = inside[edge_boxes].all(axis=(1, 2))
-    return _Search(raw, inside, cr, cc, frame_of, pred, full, half)
+    return _Search(raw, inside, cr, cc, frame_of, pred, count == s * s, half)
 
 
 def _track_candidates(box: _Search, uv: np.ndarray, radius_px: float, sigma_f: float,
