@@ -346,3 +346,104 @@ def local_maxima(img, idx, offsets, strict, keep):
                 win = False
                 break
         keep[t] = win
+
+
+
+@numba.njit(cache=True, nogil=True)
+def clipped_int_sums(flat, med, lo, quantum, ok, use_ok, s1, s2, n_keep):
+    """Clipped sums of tracking search boxes of 8/16-bit unsigned pixels
+    (hil.centroid.tracking._box_stats): for each row i of ``flat`` (N, S) with median med[i] and
+    15.87 % quantile lo[i], the kept pixels are the usable ones (``ok``, used if ``use_ok``)
+    strictly within 3 max(med - lo, quantum) of med; s1 = sum (x - med), s2 = sum (x - med)^2
+    over them (exact integer sums) and n_keep their count. Returns False (nothing filled) when
+    a box's 3 sigma does not fit the signed type of the pixels' width (the caller then uses
+    the float path)."""
+    n, size = flat.shape
+    top = np.iinfo(flat.dtype).max
+    limit = (top + 1) // 2
+    for i in range(n):
+        if not 3.0 * max(med[i] - lo[i], max(quantum[i], 1e-12)) < limit:
+            return False
+    for i in range(n):
+        m_i = int(med[i])
+        t_i = int(3.0 * max(med[i] - lo[i], max(quantum[i], 1e-12)))
+        lo_i = min(max(m_i - t_i + 1, 0), top)
+        hi_i = min(max(m_i + t_i - 1, 0), top)
+        a1 = 0
+        a2 = 0
+        k = 0
+        row = flat[i]
+        for j in range(size):
+            x = int(row[j])
+            if x >= lo_i and x <= hi_i and (not use_ok or ok[i, j]):
+                d = x - m_i
+                a1 += d
+                a2 += d * d
+                k += 1
+        s1[i] = a1
+        s2[i] = a2
+        n_keep[i] = k
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def box_maxima(sm, rim, bg, noise, loose, knorm, usable, half, cr, cc, u, v, r2, threshold,
+               ib, dy, dx, sig):
+    """Candidates of the smoothed search boxes sm (N, M, M) (hil.centroid.tracking.
+    _track_candidates): pixels at least ``rim`` from a box's edge above bg + loose * noise,
+    usable (``usable`` (N, S, S), box half-size ``half``), within r2 (px^2) of the prediction
+    (u, v) (box centre (cc, cr)), of significance (sm - bg) / (knorm noise) above
+    ``threshold`` and >= their 8 neighbours; box, row and column offsets from the box centre
+    and significance into ib, dy, dx, sig in row-major order of the stack. Returns their
+    number."""
+    n, m, _ = sm.shape
+    c0 = m // 2
+    k = 0
+    for i in range(n):
+        lim = bg[i] + loose * noise[i]
+        den = knorm * noise[i]
+        for y in range(rim, m - rim):
+            for x in range(rim, m - rim):
+                val = sm[i, y, x]
+                if not val > lim:
+                    continue
+                s = (val - bg[i]) / den
+                ry, rx = y - c0, x - c0
+                d2 = (float(cc[i] + rx) - u[i]) ** 2 + (float(cr[i] + ry) - v[i]) ** 2
+                if not (usable[i, half + ry, half + rx] and d2 <= r2 and s > threshold):
+                    continue
+                if not (val >= sm[i, y, x + 1] and val >= sm[i, y + 1, x]
+                        and val >= sm[i, y + 1, x + 1] and val >= sm[i, y + 1, x - 1]
+                        and val >= sm[i, y, x - 1] and val >= sm[i, y - 1, x]
+                        and val >= sm[i, y - 1, x - 1] and val >= sm[i, y - 1, x + 1]):
+                    continue
+                ib[k], dy[k], dx[k], sig[k] = i, ry, rx, s
+                k += 1
+    return k
+
+
+@numba.njit(cache=True, nogil=True)
+def gather_boxes(a, rows, cols, half, raw, inside):
+    """Boxes of half-size ``half`` px about pixels (rows, cols) (N,) of frame ``a`` into raw
+    (N, S, S), indices clipped to the frame; ``inside`` (N, S, S): the pixel is in the frame and
+    its box has at least 4 half such pixels (else the whole box is unusable). Returns each box's
+    number of pixels in the frame (hil.centroid.tracking._gather_boxes)."""
+    h, w = a.shape
+    s = 2 * half + 1
+    count = np.empty(rows.size, np.int64)
+    for i in range(rows.size):
+        k = 0
+        for y in range(s):
+            yy = rows[i] - half + y
+            yin = yy >= 0 and yy < h
+            yc = min(max(yy, 0), h - 1)
+            for x in range(s):
+                xx = cols[i] - half + x
+                raw[i, y, x] = a[yc, min(max(xx, 0), w - 1)]
+                inn = yin and xx >= 0 and xx < w
+                inside[i, y, x] = inn
+                k += inn
+        count[i] = k
+        if k < 4 * half:
+            inside[i] = False
+    return count

@@ -23,7 +23,7 @@ from hil.centroid.frame import (
     _packing_sample,
     _saturation_and_quantum,
 )
-from hil.centroid.detect import R_MIN_HOT, _OFFSETS_8, _kernel, _kernel_norm
+from hil.centroid.detect import R_MIN_HOT, _kernel, _kernel_norm
 from hil.centroid.psf_fit import _RHO_TABLE, _Windows
 from hil.centroid.measure import (
     _Cands,
@@ -126,6 +126,9 @@ def _box_stats(raw: np.ndarray, valid: np.ndarray, full: np.ndarray, quantum: np
     s0 = np.maximum(med - lo, np.maximum(quantum, 1e-12))
     thr = 3.0 * s0  # an integer for integer frames (med, lo and the data step are)
     small = flat.dtype.kind == "u" and flat.dtype.itemsize <= 2
+    sums = _clipped_sums_compiled(flat, med, lo, quantum, ok) if small else None
+    if sums is not None:
+        return _box_finish(med, *sums, quantum, frame_of, n_frames)
     if small and np.all(thr < 2 ** (8 * flat.dtype.itemsize - 1)):
         # unsigned 8/16-bit: the kept pixels are the integers in (med - thr, med + thr); their
         # deviations fit the signed type of the same width, so the wrapped difference is exact
@@ -151,6 +154,26 @@ def _box_stats(raw: np.ndarray, valid: np.ndarray, full: np.ndarray, quantum: np
         s1 = d.sum(axis=1)
         s2 = np.einsum("nk,nk->n", d, d)
     n_keep = keep.view(np.uint8).sum(axis=1, dtype=np.int32)
+    return _box_finish(med, s1, s2, n_keep, quantum, frame_of, n_frames)
+
+
+def _clipped_sums_compiled(flat, med, lo, quantum, ok):
+    """(s1, s2, n_keep) of :func:`_box_stats`'s unsigned 8/16-bit path in one compiled pass
+    (:func:`hil.centroid.kernels.clipped_int_sums`; exact integer sums, so the same numbers), or
+    None when a box's 3 sigma is too wide for that path."""
+    from hil.centroid import kernels
+
+    n = flat.shape[0]
+    s1, s2, n_keep = np.empty(n), np.empty(n), np.empty(n, np.int32)
+    use_ok = ok is not None
+    if not kernels.clipped_int_sums(flat, med, lo, np.asarray(quantum, float),
+                                    ok if use_ok else np.ones((1, 1), bool), use_ok, s1, s2, n_keep):
+        return None
+    return s1, s2, n_keep
+
+
+def _box_finish(med, s1, s2, n_keep, quantum, frame_of, n_frames):
+    """Background and noise of :func:`_box_stats` from the median and the clipped sums."""
     k = np.maximum(n_keep, 2)
     mean = s1 / k
     ss = s2 - 2.0 * mean * s1 + n_keep * mean * mean  # sum (d - mean)^2 over the kept pixels
@@ -203,43 +226,27 @@ class _Search:
 
 def _gather_boxes(tracks: list[_TrackFrame], half: int) -> _Search:
     """Boxes of half-size ``half`` px about the rounded predictions of every frame; a box with
-    fewer than 4 half usable pixels (mostly off the frame) is unusable as a whole. Boxes inside
-    the frame are copied from a sliding-window view (whole rows at a time), the others pixel by
-    pixel with their indices clipped to the frame."""
+    fewer than 4 half usable pixels (mostly off the frame) is unusable as a whole. One compiled
+    copy per frame (:func:`hil.centroid.kernels.gather_boxes`), indices clipped to the frame."""
+    from hil.centroid import kernels
+
     n = sum(t.uv.shape[0] for t in tracks)
     s = 2 * half + 1
     dtype = np.result_type(*[t.a.dtype for t in tracks])
     raw = np.empty((n, s, s), dtype)
-    inside = np.ones((n, s, s), bool)
-    off = np.arange(-half, half + 1)
+    inside = np.empty((n, s, s), bool)
     cr = np.round(np.concatenate([t.uv[:, 1] for t in tracks])).astype(np.int64)
     cc = np.round(np.concatenate([t.uv[:, 0] for t in tracks])).astype(np.int64)
     frame_of = np.concatenate([np.full(t.uv.shape[0], k) for k, t in enumerate(tracks)])
     pred = np.concatenate([np.arange(t.uv.shape[0]) for t in tracks])
-    lo, edge_boxes = 0, []
+    count = np.empty(n, np.int64)
+    lo = 0
     for t in tracks:
         hi = lo + t.uv.shape[0]
-        h, w = t.a.shape
-        r, c = cr[lo:hi], cc[lo:hi]
-        within = (r >= half) & (r < h - half) & (c >= half) & (c < w - half)
-        if within.any():
-            view = np.lib.stride_tricks.sliding_window_view(t.a, (s, s))
-            raw[lo:hi][within] = view[r[within] - half, c[within] - half]
-        edge = np.nonzero(~within)[0]
-        if edge.size:
-            edge_boxes.append(lo + edge)
-            ys, xs = r[edge, None] + off, c[edge, None] + off
-            inside[lo + edge] = (((ys >= 0) & (ys < h))[:, :, None]
-                                 & ((xs >= 0) & (xs < w))[:, None, :])
-            yc, xc = np.minimum(np.maximum(ys, 0), h - 1), np.minimum(np.maximum(xs, 0), w - 1)
-            raw[lo + edge] = t.a[yc[:, :, None], xc[:, None, :]]
+        a = t.a if t.a.dtype == dtype else t.a.astype(dtype)
+        count[lo:hi] = kernels.gather_boxes(a, cr[lo:hi], cc[lo:hi], half, raw[lo:hi], inside[lo:hi])
         lo = hi
-    full = np.ones(n, bool)
-    if edge_boxes:
-        edge_boxes = np.concatenate(edge_boxes)
-        inside[edge_boxes] &= (inside[edge_boxes].sum(axis=(1, 2)) >= 4 * half)[:, None, None]
-        full[edge_boxes] = inside[edge_boxes].all(axis=(1, 2))
-    return _Search(raw, inside, cr, cc, frame_of, pred, full, half)
+    return _Search(raw, inside, cr, cc, frame_of, pred, count == s * s, half)
 
 
 def _track_candidates(box: _Search, uv: np.ndarray, radius_px: float, sigma_f: float,
@@ -249,29 +256,24 @@ def _track_candidates(box: _Search, uv: np.ndarray, radius_px: float, sigma_f: f
     and 4-neighbour mean above ``bg`` (ADU) for the hot-pixel test.
 
     The significance is (smoothed - bg) / (noise sqrt(sum K^2)) of the box with unusable pixels
-    set to 0; a maximum is >= its 8 neighbours."""
+    set to 0; a maximum is >= its 8 neighbours (the search: :func:`hil.centroid.kernels.box_maxima`,
+    one compiled pass over the smoothed boxes)."""
     reach = int(np.ceil(radius_px))
     k1 = _kernel(sigma_f)
     knorm = _kernel_norm(sigma_f)
     sm, e = _smooth_boxes(box, k1, reach + 1)  # valid: the search square and a 1-px rim
-    m = sm.shape[1]
-    loose = bg[:, None, None] + (sigma_threshold * knorm * (1.0 - 1e-9)) * noise[:, None, None]
-    above = sm > loose
+    from hil.centroid import kernels
+
     rim = e + 1  # outside the search square: no candidates
-    above[:, :rim] = above[:, m - rim:] = above[:, :, :rim] = above[:, :, m - rim:] = False
-    flat = sm.reshape(-1)
-    at = np.flatnonzero(above)
-    ib, rest = np.divmod(at, m * m)
-    dy, dx = rest // m - m // 2, rest % m - m // 2
+    size = sm.size
+    ib, dy, dx = np.empty(size, np.int64), np.empty(size, np.int64), np.empty(size, np.int64)
+    sig = np.empty(size)
+    k = kernels.box_maxima(sm, rim, bg, noise, sigma_threshold * knorm * (1.0 - 1e-9), knorm,
+                           box.usable, box.half, box.cr, box.cc, np.ascontiguousarray(uv[:, 0]),
+                           np.ascontiguousarray(uv[:, 1]), float(radius_px) ** 2,
+                           float(sigma_threshold), ib, dy, dx, sig)
+    ib, dy, dx, sig = ib[:k], dy[:k], dx[:k], sig[:k]
     h = box.half
-    val = flat[at]
-    sig = (val - bg[ib]) / (knorm * noise[ib])
-    dist2 = ((box.cc[ib] + dx).astype(float) - uv[ib, 0]) ** 2 + \
-        ((box.cr[ib] + dy).astype(float) - uv[ib, 1]) ** 2
-    cand = box.usable[ib, h + dy, h + dx] & (dist2 <= radius_px ** 2) & (sig > sigma_threshold)
-    for dr, dc in _OFFSETS_8:
-        cand &= val >= flat[at + (dr * m + dc)]
-    ib, dy, dx, sig = ib[cand], dy[cand], dx[cand], sig[cand]
     raw = box.raw
     by, bx = h + dy, h + dx
     peak = raw[ib, by, bx].astype(np.float64) - bg[ib]
