@@ -55,12 +55,21 @@ def first_sample_utc(session) -> str | None:
     return None
 
 
+#: What :func:`write_stations` writes in its folder, by kind.
+STATION_FILES = {"csv": "stations.csv", "geojson": "stations.geojson", "png": "stations.png"}
+
+
+def station_paths(out) -> dict[str, Path]:
+    """{kind: path} of the files :func:`write_stations` writes in ``out``."""
+    return {kind: Path(out) / name for kind, name in STATION_FILES.items()}
+
+
 def write_stations(folders, out) -> dict[str, Path]:
     """stations.csv, stations.geojson and stations.png in ``out`` for the sessions in ``folders``."""
     rows = [station_row(f) for f in folders]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": out / "stations.csv", "geojson": out / "stations.geojson", "png": out / "stations.png"}
+    paths = station_paths(out)
     with paths["csv"].open("w", newline="", encoding="utf-8") as fh:
         w = csv.DictWriter(fh, fieldnames=COLUMNS)
         w.writeheader()

@@ -487,11 +487,14 @@ def report(
 def stations(
     folders: list[Path] = typer.Argument(..., help="Session folders, one station each."),
     out: Path = typer.Option(..., "--out", help="Folder for stations.csv, stations.geojson and stations.png."),
+    overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
 ):
     """Collect the measured deflections of the vertical of many sessions into one table (CSV,
-    GeoJSON) and a map of the deflection vectors (docs/astrogeodetic.md)."""
-    from field.stations import StationError, write_stations
+    GeoJSON) and a map of the deflection vectors (docs/astrogeodetic.md). Existing station files
+    in --out are refused without --overwrite."""
+    from field.stations import StationError, station_paths, write_stations
 
+    refuse_existing(station_paths(out).values(), overwrite)
     try:
         paths = write_stations(folders, out)
     except (StationError, HilError, ValueError, FileNotFoundError) as exc:

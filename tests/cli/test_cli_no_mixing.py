@@ -128,3 +128,16 @@ def test_a_twin_calibration_capture_refuses_the_real_devices_survey(tmp_path):
     r = CliRunner().invoke(app, ["calibrate", "capture", "--plan", str(tmp_path / "p.toml"), "--out", str(tmp_path / "c"),
                                  "--real", "--device", str(REAL_HEAD), "--perturb"])
     assert r.exit_code == 2 and "--perturb does not apply to real devices" in r.output, r.output
+
+
+
+def test_stations_refuses_its_earlier_table_and_map_before_any_work(tmp_path):
+    dest = tmp_path / "st"
+    dest.mkdir()
+    old = {"stations.csv": b"station\n", "stations.geojson": b"{}\n", "stations.png": b"x"}
+    for name, data in old.items():
+        (dest / name).write_bytes(data)
+    # refused before the sessions are read (the folder named here does not exist)
+    r = CliRunner().invoke(app, ["field", "stations", str(tmp_path / "nosuch"), "--out", str(dest)])
+    assert r.exit_code == 2 and "stations.csv exists; pass --overwrite" in r.output, r.output
+    assert {n: (dest / n).read_bytes() for n in old} == old  # untouched

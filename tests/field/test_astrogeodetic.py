@@ -113,7 +113,11 @@ def test_stations_table_geojson_and_map_read_back(stations, tmp_path):
     from PIL import Image
 
     folders = {name: f for name, (f, _) in stations.items()}
-    r = CliRunner().invoke(app, ["field", "stations", *map(str, folders.values()), "--out", str(tmp_path / "st")])
+    args = ["field", "stations", *map(str, folders.values()), "--out", str(tmp_path / "st")]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert CliRunner().invoke(app, args).exit_code == 2   # its own files: refused without --overwrite
+    r = CliRunner().invoke(app, args + ["--overwrite"])
     assert r.exit_code == 0, r.output
     measured = {n: _read(f, "summary.json")["combined"]["deflection_measured"] for n, f in folders.items()}
     sites = {n: _read(f, "session.json")["site"] for n, f in folders.items()}
