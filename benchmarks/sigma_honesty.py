@@ -2,14 +2,13 @@
 
 ``.venv/bin/python benchmarks/sigma_honesty.py [--seeds 1-30] [--samples 40] [--keep DIR] [--calibrated]``
 
-Each seed is one session of the paper's field twin (``field.runner.run_twin_session``: the
-four-position plan, ``--samples`` in all, 4 x 10 by default, no recording, no frames), solved
-with the nominal device (the calibration term is then the budget's ``device.*`` sizes), or with
-``--calibrated`` with that seed's own calibration night
-(``field.calibration_night.calibrate_field_head``). The summary's
-``combined.normalised_errors`` is the signed true error over the stated sigma; over n seeds its
-standard deviation should be 1 within the chi distribution's 2-sigma band
-1 +- 2 / sqrt(2 (n - 1)). A second table splits the true errors (astronomic, arcsec, east /
+Each seed is one session of the paper's field twin (``field.honesty.honesty_session``, which the
+suite's test of the same claim runs too: the four-position plan, ``--samples`` in all, 4 x 10 by
+default, no recording, no frames), solved with the nominal device (the calibration term is then
+the budget's ``device.*`` sizes), or with ``--calibrated`` with that seed's own calibration night.
+The summary's ``combined.normalised_errors`` is the signed true error over the stated sigma;
+over n seeds its standard deviation should be 1 within the chi distribution's 2-sigma band
+1 +- 2 / sqrt(2 (n - 1)) (``field.honesty.std_band``). A second table splits the true errors (astronomic, arcsec, east /
 north / azimuth) into the shares the twin's recorded draws explain, through the same response
 the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device,
 as the session.json ``truth.device`` records it, minus the device the session was solved with) and the refraction model
@@ -26,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import shutil
 import sys
 import tempfile
 import time
@@ -46,31 +44,11 @@ def seed_list(text: str) -> list[int]:
     return out
 
 
-def run_seed(folder: Path, seed: int, samples: int, calibrated: bool) -> None:
-    """One twin session of ``seed`` into ``folder`` (skipped when its fixes are there)."""
-    from field.runner import RunConfig
-    from field.twin import run_twin_session
-
-    if (folder / "fixes.jsonl").is_file() and (folder / "summary.json").is_file():
-        return
-    if folder.exists():
-        shutil.rmtree(folder)
-    calibration = None
-    if calibrated:
-        from field.calibration_night import calibrate_field_head
-
-        night = folder.parent / f"cal{seed:02d}"
-        if not (night / "calibrated.toml").is_file():
-            calibrate_field_head(night, seed=seed, crossval=False, report=False)
-        calibration = night / "calibrated.toml"
-    run_twin_session(folder, seed=seed, calibration=calibration,
-                     config=RunConfig(samples=samples, recording=False, frame_every=0))
-
-
 def score(folder: Path) -> dict:
     """The normalised errors of a session (summary made again from its files) and its true
     errors split by source: {ratio: (lat, lon, az), err, device, refraction, random: (E, N, A)}."""
     from calibration.model import camera_vector
+    from field.honesty import normalised_ratios
     from field.summary import read_fixes, summarize
     from field.uncertainty import combined_response, session_systematics, star_pixels
     from hil.device import parse_device
@@ -78,10 +56,10 @@ def score(folder: Path) -> dict:
 
     summary, _, _ = summarize(folder)
     comb = summary["combined"]
-    ne = comb["normalised_errors"]["astronomic"]
+    lat, lon, az = ratio = normalised_ratios(summary)
     sg = comb["astronomic"]["sigma"]
     cos_lat = math.cos(math.radians(comb["astronomic"]["lat_deg"]))
-    err = np.array([ne["lon"] * sg["lon_arcsec"] * cos_lat, ne["lat"] * sg["lat_arcsec"], ne["azimuth0"] * sg["azimuth_arcsec"]])
+    err = np.array([lon * sg["lon_arcsec"] * cos_lat, lat * sg["lat_arcsec"], az * sg["azimuth_arcsec"]])
     # the draws' shares, through the sigma's own response
     from field.plans import combine
 
@@ -98,7 +76,7 @@ def score(folder: Path) -> dict:
     refr = float(session.truth["session_draws"]["refraction_error_arcsec"])
     rnd = comb["uncertainty"]["random_sigma_arcsec"]
     check = comb["uncertainty"].get("residual_check") or {}
-    return {"ratio": np.array([ne["lat"], ne["lon"], ne["azimuth0"]]), "err": err, "device": k[:, : dc.size] @ dc,
+    return {"ratio": ratio, "err": err, "device": k[:, : dc.size] @ dc,
             "chi2": (check.get("chi2", np.nan), check.get("dof", np.nan), check.get("p_value", np.nan)),
             "refraction": k[:, -1] * refr if k.shape[1] > dc.size else np.zeros(3),
             "random": np.array([rnd["east"], rnd["north"], rnd["azimuth0"]])}
@@ -111,17 +89,19 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", type=Path, default=None, help="keep (and reuse) the sessions in this folder")
     ap.add_argument("--calibrated", action="store_true", help="a calibration night per seed, solved with it")
     args = ap.parse_args(argv)
+    from field.honesty import honesty_session, std_band
+
     seeds = seed_list(args.seeds)
     root = args.keep or Path(tempfile.mkdtemp(prefix="sigma-honesty-"))
     rows, t0 = [], time.time()
     for i, s in enumerate(seeds):
         folder = root / f"s{s:02d}"
-        run_seed(folder, s, args.samples, args.calibrated)
+        honesty_session(folder, s, args.samples, args.calibrated)
         rows.append(score(folder))
         print(f"  seed {s}: {i + 1}/{len(seeds)} ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     n = len(rows)
     ratio = np.array([r["ratio"] for r in rows])
-    half = 2.0 / math.sqrt(2.0 * (n - 1))
+    lo, hi = std_band(n, 2.0)
     sd = ratio.std(axis=0, ddof=1)
     device = "calibrated (a night per seed)" if args.calibrated else "nominal (budget device.* sizes)"
     print(f"\nstd of true error / stated sigma, astronomic: {n} seeds ({args.seeds}), {args.samples} samples, "
@@ -129,10 +109,10 @@ def main(argv=None) -> int:
     print(f"{'':10s}{'std':>7s}{'mean':>7s}{'rms':>7s}   band (2 sigma)")
     ok = True
     for j, name in enumerate(("latitude", "longitude", "azimuth")):
-        inside = abs(sd[j] - 1.0) <= half
+        inside = lo <= sd[j] <= hi
         ok &= bool(inside)
         print(f"{name:10s}{sd[j]:7.2f}{ratio[:, j].mean():7.2f}{math.sqrt(np.mean(ratio[:, j] ** 2)):7.2f}   "
-              f"[{1 - half:.2f}, {1 + half:.2f}] {'ok' if inside else 'OUT'}")
+              f"[{lo:.2f}, {hi:.2f}] {'ok' if inside else 'OUT'}")
 
     def rms(key):
         return np.sqrt(np.mean(np.array([r[key] for r in rows]) ** 2, axis=0))

@@ -307,15 +307,16 @@ class Combined:
                                                                   np.sqrt(np.diag(self.random_cov)).tolist()))}
         return out
 
-    def attach_sigma(self, syst, height_m: float = 0.0, pixels: dict | None = None) -> None:
+    def attach_sigma(self, syst, height_m: float = 0.0, pixels: dict | None = None, respond=None) -> None:
         """State the 1-sigma of the estimate and of each position's mean (:mod:`field.uncertainty`)
         from the random covariance found by :func:`combine` and the session's systematics,
         carried through the stars each position used (``pixels``:
-        :func:`field.uncertainty.star_pixels`; None: every camera's whole field)."""
+        :func:`field.uncertainty.star_pixels`; None: every camera's whole field; or ``respond``,
+        the live view's responses kept between updates, :class:`field.uncertainty.LiveResponses`)."""
         from field.uncertainty import combined_covariance, combined_response, geodetic_cov, sigma_dict
 
         pinv = None if self.design is None else np.linalg.pinv(self.design[0])
-        k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv)
+        k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv, respond)
         self.shared = (k, s)  # what each shared source adds: field.summary.deflection_budget
         self.random_cov = _random_cov(self.positions, self.design)[0]
         self.residual_check = _residual_check(self.positions, self.design, e @ s @ e.T)

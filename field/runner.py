@@ -908,6 +908,8 @@ class FieldSession:
                 self._solve_unsolved(unsolved, session)
             self.acquisition.start()
             self._process()
+            self.stats.finish()   # the live figures' last update: exact, as the summary's
+            self.view.update(self.stats)
             quick = False
         finally:
             sys.setswitchinterval(old_switch)

@@ -845,7 +845,8 @@ class RunningStats:
         self.pos: list[float] = []
         self.az: list[float] = []
         self._astro: list[tuple] = []
-        self._stars: list[tuple] = []  # (plan angle, the fix's stars): field.uncertainty.star_pixels
+        self._responses = None  # field.uncertainty.LiveResponses: the stars pooled as the fixes come
+        self.live_refresh = None  # its refresh fraction (None: field.uncertainty.LIVE_REFRESH)
         self.combined: dict | None = None
         self.device_errors: Counter = Counter()
         self.device_last_error: dict[str, str] = {}
@@ -874,7 +875,7 @@ class RunningStats:
             self.pos.append(row["position_m"])
             self.az.append(row["azimuth_arcsec"])
             self._astro.append((fix.lat_deg, fix.lon_deg, fix.azimuth_deg, float(line.get("plan_turntable_deg") or 0.0), tt))
-            self._stars.append((self._astro[-1][3], fix.stars))
+            self._live_responses().add(self._astro[-1][3], fix.stars)
             if self.solved % self.combine_every == 0:
                 self._combine()
                 sig = (self.combined or {}).get("sigma")
@@ -891,16 +892,29 @@ class RunningStats:
         dov = (self.site or {}).get("dov_arcsec") or (0.0, 0.0)
         comb = combine(a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4], dov_arcsec=dov)
         if self.systematics is not None:
-            from field.uncertainty import star_pixels
-
+            live = self._live_responses()
             comb.attach_sigma(self.systematics, float((self.site or {}).get("height_m") or 0.0),
-                              star_pixels(self._stars) or None)
+                              respond=lambda key: live.respond(self.systematics, key))
         err = self.scorer.combined(comb)
         self.combined = {"position_m": err.get("geodetic_position_m", float("nan")),
                          "azimuth_arcsec": err.get("geodetic_azimuth0_arcsec", float("nan")),
                          "bias_arcsec": comb.bias_arcsec,
                          "positions": len(comb.positions), "sigma": comb.geodetic_sigma,
                          "deflection": _live_deflection(comb, self.site)}
+
+    def _live_responses(self):
+        if self._responses is None:
+            from field.uncertainty import LIVE_REFRESH, LiveResponses
+
+            self._responses = LiveResponses(LIVE_REFRESH if self.live_refresh is None else self.live_refresh)
+        return self._responses
+
+    def finish(self) -> None:
+        """The end of the run: the combined estimate once more from every solved fix, each
+        position's response from all its stars (exact, as the summary computes it)."""
+        if self.solved:
+            self._live_responses().exact()
+            self._combine()
 
     def running(self) -> dict:
         """Eq. 15 (M, MS) of the per-fix errors so far."""

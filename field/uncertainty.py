@@ -179,29 +179,137 @@ def position_response(syst: "Systematics", pixels: dict | None) -> tuple[np.ndar
     return r, s
 
 
+class StarPool:
+    """The stars the solved fixes used, pooled in cells as the fixes come (what
+    :func:`star_pixels` returns, for the fixes added so far): per position key, camera and cell
+    of ``cell_px`` the cell's uses (u, v, the solver's weight 1/sigma^2). :meth:`cell_weights`
+    are a position's cells' summed weights, kept as the fixes come."""
+
+    def __init__(self, cell_px: float = 16.0):
+        self.cell_px = cell_px
+        self._pool: dict = {}
+        self._cell_w: dict = {}
+        self._uses: dict = {}
+
+    def add(self, angle_deg: float, stars) -> object:
+        """Pool one fix's ``stars`` (its record's list) at plan angle ``angle_deg``; returns the
+        position key (:func:`hil.plan.position_key`)."""
+        from hil.plan import position_key
+
+        key = position_key(angle_deg)
+        per = self._pool.setdefault(key, {})
+        weights = self._cell_w.setdefault(key, {})
+        for st in stars or ():
+            if st.get("used"):
+                where = (round(float(st["u"]) / self.cell_px), round(float(st["v"]) / self.cell_px))
+                cell = per.setdefault(st["camera"], {}).setdefault(where, [])
+                sig = st.get("sigma_arcsec")
+                w = 1.0 / sig ** 2 if sig else 1.0
+                cell.append((float(st["u"]), float(st["v"]), w))
+                weights[st["camera"], where] = weights.get((st["camera"], where), 0.0) + w
+                self._uses[key] = self._uses.get(key, 0) + 1
+        return key
+
+    def cell_weights(self, key, merge: int = 1) -> dict:
+        """{(camera, block): summed weight} of position ``key`` (empty when none), the cells
+        merged ``merge`` x ``merge`` into blocks."""
+        out: dict = {}
+        for (cam, (cu, cv)), w in self._cell_w.get(key, {}).items():
+            block = (cam, cu // merge, cv // merge)
+            out[block] = out.get(block, 0.0) + w
+        return out
+
+    def uses(self, key) -> int:
+        """How many star uses are pooled at position ``key``."""
+        return self._uses.get(key, 0)
+
+    def pixels(self, key) -> dict | None:
+        """{camera: (u, v, weight)} of position ``key`` (None without stars): u, v each cell's
+        mean, weight the sum of its uses' weights."""
+        out = {}
+        for cam, cells in self._pool.get(key, {}).items():
+            uvw = np.array([(*np.mean(np.asarray(c)[:, :2], axis=0), np.sum(np.asarray(c)[:, 2])) for c in cells.values()])
+            out[cam] = (uvw[:, 0], uvw[:, 1], uvw[:, 2])
+        return out or None
+
+    def all_pixels(self) -> dict:
+        """{position key: {camera: (u, v, weight)}} of every position with stars."""
+        return {key: pix for key in self._pool if (pix := self.pixels(key)) is not None}
+
+
 def star_pixels(fixes, cell_px: float = 16.0) -> dict:
     """{position key: {camera: (u, v, weight)}} of the stars the solved fixes used. ``fixes``:
     iterable of (plan turntable angle deg, the fix record's ``stars`` list). The uses are pooled
     in cells of ``cell_px`` (a star tracked over many fixes is one cell): u, v the cell's mean,
     weight the sum over its uses of the solver's weight 1/sigma^2 (the star's ``sigma_arcsec``,
-    hil.solve's centroid error and model floor), or its number of uses for records without it."""
-    from hil.plan import position_key
-
-    pool: dict = {}
+    hil.solve's centroid error and model floor), or its number of uses for records without it
+    (:class:`StarPool`)."""
+    pool = StarPool(cell_px)
     for angle, stars in fixes:
-        per = pool.setdefault(position_key(angle), {})
-        for st in stars or ():
-            if st.get("used"):
-                cell = per.setdefault(st["camera"], {}).setdefault(
-                    (round(float(st["u"]) / cell_px), round(float(st["v"]) / cell_px)), [])
-                sig = st.get("sigma_arcsec")
-                cell.append((float(st["u"]), float(st["v"]), 1.0 / sig ** 2 if sig else 1.0))
-    out = {}
-    for key, per in pool.items():
-        for cam, cells in per.items():
-            uvw = np.array([(*np.mean(np.asarray(c)[:, :2], axis=0), np.sum(np.asarray(c)[:, 2])) for c in cells.values()])
-            out.setdefault(key, {})[cam] = (uvw[:, 0], uvw[:, 1], uvw[:, 2])
-    return out
+        pool.add(angle, stars)
+    return pool.all_pixels()
+
+
+def weight_shift(old: dict, new: dict) -> float:
+    """How far the stars' weights moved between two :meth:`StarPool.cell_weights`: the total
+    variation distance 1/2 sum_c |w_c / W - w'_c / W'| of the normalised weights (0: the same
+    cells in the same proportions; 1: disjoint; 1 when one is empty and the other not)."""
+    w_old, w_new = sum(old.values()), sum(new.values())
+    if w_old <= 0.0 or w_new <= 0.0:
+        return 0.0 if w_old == w_new else 1.0
+    return 0.5 * sum(abs(new.get(c, 0.0) / w_new - old.get(c, 0.0) / w_old) for c in old.keys() | new.keys())
+
+
+#: The live view's refresh rule (:class:`LiveResponses`): a position's response to the shared
+#: sources is computed again when its stars' normalised weights moved by more than this total
+#: variation distance (:func:`weight_shift`, over blocks of :data:`LIVE_BLOCK_CELLS`) since it was
+#: last computed. The response (:func:`body_rotation_response`) is H^-1 sum_i w_i g_i with
+#: H = sum_i w_i h_i: it does not change when every weight grows alike (a tracked star field:
+#: the same cells, more uses), and a shift d of the normalised weights moves numerator and H each
+#: by at most d times the largest spread of the stars' own g_i, h_i, so the response by at most
+#: ~2 d of that spread, and much less where the moved weight lands near where it left (g, h are
+#: smooth over the field). 10 %: on a 1000-sample twin session the stale live 1-sigma stayed
+#: within 0.2 % of the exact one (benchmarks/live_sigma.py), below what the view prints (0.1 m of
+#: ~30 m, 0.01" of ~1"); the last update is exact (:meth:`LiveResponses.exact`).
+LIVE_REFRESH = 0.1
+
+#: The blocks (in cells of :class:`StarPool`, 8 x 16 px = 128 px, an eighth of the frame's width)
+#: over which :data:`LIVE_REFRESH` compares the weights: the stars drift across the frame by
+#: about a pixel a second with the sky, which moves their uses from cell to cell, but the
+#: response is smooth over the field and barely sees it.
+LIVE_BLOCK_CELLS = 8
+
+
+class LiveResponses:
+    """Each position's :func:`position_response` for the live view, from a :class:`StarPool`
+    filled as the fixes come, kept between updates and computed again only when the position's
+    pooled weights moved by more than ``refresh`` (:func:`weight_shift`, :data:`LIVE_REFRESH`;
+    0: whenever its stars changed at all, which gives the from-scratch result)."""
+
+    def __init__(self, refresh: float = LIVE_REFRESH):
+        self.pool = StarPool()
+        self.refresh = refresh
+        self._kept: dict = {}   # key -> (block weights when computed, (R, S), uses pooled then)
+
+    def add(self, angle_deg: float, stars) -> None:
+        self.pool.add(angle_deg, stars)
+
+    def exact(self) -> None:
+        """From the next :meth:`respond` on, every response is that of all the stars pooled."""
+        self.refresh = 0.0
+
+    def respond(self, syst: "Systematics", key) -> tuple[np.ndarray, np.ndarray]:
+        """(R, S) of position ``key`` (:func:`position_response` of its pooled stars)."""
+        now = self.pool.cell_weights(key, LIVE_BLOCK_CELLS)
+        kept = self._kept.get(key)
+        if kept is not None and self.refresh == 0.0:
+            stale = self.pool.uses(key) != kept[2]
+        else:
+            stale = kept is None or weight_shift(kept[0], now) > self.refresh
+        if stale:
+            kept = (now, position_response(syst, self.pool.pixels(key)), self.pool.uses(key))
+            self._kept[key] = kept
+        return kept[1]
 
 
 def _body_to_en(azimuth_deg: float) -> np.ndarray:
@@ -211,7 +319,7 @@ def _body_to_en(azimuth_deg: float) -> np.ndarray:
     return np.array([[math.sin(a), -math.cos(a)], [math.cos(a), math.sin(a)]])
 
 
-def combined_response(syst: "Systematics", positions, pixels: dict | None, design_pinv) -> tuple:
+def combined_response(syst: "Systematics", positions, pixels: dict | None, design_pinv, respond=None) -> tuple:
     """(K, S, per_position, E): K (3, m) the derivative of the combined (d_E, d_N, d_A) arcsec by
     each shared source (:func:`position_response`), S (m, m) their covariance, per position
     its R (3, m), and E (2 P, m) the derivative of the positions' (d_E, d_N) means. Each
@@ -219,12 +327,18 @@ def combined_response(syst: "Systematics", positions, pixels: dict | None, desig
     azimuth A_p of X_B there; the least squares y_p = u + M_p b (design_pinv: its
     pseudo-inverse, rows u_E, u_N, b_rho, b_tau) takes what turns with the table into the bias
     and leaves the rest in u; with no design (one position, bias not estimated) u is the
-    positions' mean. The azimuth is the mean of the positions' d_A."""
+    positions' mean. The azimuth is the mean of the positions' d_A. ``respond``: a position
+    key's (R, S) instead of :func:`position_response` of ``pixels`` (the live view's
+    :meth:`LiveResponses.respond`)."""
     from hil.plan import position_key
+
+    if respond is None:
+        def respond(key):
+            return position_response(syst, None if pixels is None else pixels.get(key))
 
     rs, s = [], np.zeros((0, 0))
     for p in positions:
-        r, s = position_response(syst, None if pixels is None else pixels.get(position_key(p.angle_deg)))
+        r, s = respond(position_key(p.angle_deg))
         rs.append(r)
     m = s.shape[0]
     if m == 0 or any(r.shape[1] != m for r in rs):   # a position without stars: the whole field for all

@@ -9,6 +9,7 @@ position's own is not in the sigma (docs/field.md: the twin's positions agree wi
 errors); the positions' residual check flags it.
 """
 
+import json
 import math
 
 import numpy as np
@@ -177,3 +178,75 @@ def test_combined_sigma_is_honest_when_the_calibration_acts_through_unequal_star
     field = np.std(np.array(ratios["field"]), axis=0, ddof=1)
     assert np.all(np.abs(std - 1.0) < band["stars"]), std
     assert np.any(field > 1.0 + band["field"]), field
+
+
+#: The twin sessions of the honesty test below: seeds, samples (4 positions x 3) and the total
+#: false-failure rate of its band over the three components.
+HONESTY_SEEDS, HONESTY_SAMPLES, HONESTY_FALSE_RATE = tuple(range(1, 11)), 12, 1e-3
+
+
+def test_the_stated_sigma_is_honest_over_seeds_of_the_twin(tmp_path):
+    """Over twin sessions of seeds 1-10 (field.honesty: the paper's field twin, four positions x
+    3 samples, nominal device, no frames, no recording), the std of the true error divided by
+    the stated sigma (latitude, longitude, azimuth at turntable 0) is in 1 +- k / sqrt(2 (n - 1)):
+    honest ratios are unit normals, (n - 1) s^2 is chi-square with n - 1 dof, and k = 3.594
+    makes the exact false-failure rate 1e-3 over the three components (field.honesty.band_k),
+    band [0.15, 1.85] for n = 10. Measured: 1.12, 0.73, 0.93. With 10 seeds the band catches a
+    sigma wrong by a factor of about 2; benchmarks/sigma_honesty.py runs 30 or 60 seeds (4 x 3
+    samples, seeds 1-30: 0.90, 0.87, 1.05)."""
+    from field.honesty import band_false_rate, band_k, honesty_session, normalised_ratios, std_band
+
+    n = len(HONESTY_SEEDS)
+    k = band_k(n, HONESTY_FALSE_RATE)
+    assert band_false_rate(n, k) == pytest.approx(HONESTY_FALSE_RATE, rel=1e-6)
+    lo, hi = std_band(n, k)
+    ratios = []
+    for seed in HONESTY_SEEDS:
+        folder = honesty_session(tmp_path / f"s{seed:02d}", seed, HONESTY_SAMPLES)
+        summary = json.loads((folder / "summary.json").read_text(encoding="utf-8"))
+        assert summary["combined"]["fixes_used"] == HONESTY_SAMPLES
+        ratios.append(normalised_ratios(summary))
+    sd = np.std(ratios, axis=0, ddof=1)
+    assert np.all(np.isfinite(sd)) and np.all((lo <= sd) & (sd <= hi)), (sd, (lo, hi))
+
+
+def test_the_live_responses_are_kept_while_the_stars_keep_their_proportions_and_exact_at_the_end():
+    """LiveResponses (the live view's) pools the stars as they come: the same cells as
+    star_pixels, a response computed again only when the normalised weights moved by more than
+    its refresh fraction (a tracked field seen again: kept, and equal to the exact response, the
+    response being invariant to a common scale of the weights), and after ``exact`` the response
+    of every star pooled (to the last bit: the same pooled pixels)."""
+    from field.uncertainty import LiveResponses, Systematics, budget_camera_cov, position_response, star_pixels
+    from hil.budget import load_budget
+    from hil.device import nominal_device
+
+    dev = nominal_device()
+    syst = Systematics(np.zeros((3, 3)), "budget", 4.2, 0.5, (0.7, 0.7), budget_camera_cov(dev, load_budget(None)),
+                       dev)
+    rng = np.random.default_rng(3)
+
+    def field(n, cams):
+        return [{"camera": c.name, "u": float(rng.uniform(0, c.width - 1)), "v": float(rng.uniform(0, c.height - 1)),
+                 "sigma_arcsec": float(rng.uniform(0.3, 1.9)), "used": True} for c in cams for _ in range(n)]
+
+    tracked, other = field(8, dev.cameras), field(8, dev.cameras[:1])
+    live = LiveResponses(refresh=0.1)
+    live.add(0.0, tracked)
+    first = live.respond(syst, 0.0)
+    assert np.array_equal(first[0], position_response(syst, star_pixels([(0.0, tracked)])[0.0])[0])
+    for _ in range(3):   # the same stars again: the weights keep their proportions, the response its value
+        live.add(0.0, tracked)
+    assert live.respond(syst, 0.0) is first
+    exact = position_response(syst, star_pixels([(0.0, tracked)] * 4)[0.0])[0]
+    assert first[0] == pytest.approx(exact, rel=1e-9, abs=1e-12)
+    live.add(0.0, other)   # 15 % of the weight (total variation) moves to one camera: computed again
+    fixes = [(0.0, tracked)] * 4 + [(0.0, other)]
+    assert live.respond(syst, 0.0) is not first
+    assert np.array_equal(live.pool.all_pixels()[0.0]["cam0"][2], star_pixels(fixes)[0.0]["cam0"][2])
+    live.add(0.0, other[:1])
+    kept = live.respond(syst, 0.0)
+    live.add(0.0, other[:1])   # 7 %: kept ...
+    assert live.respond(syst, 0.0) is kept
+    live.exact()   # ... until the end: every star pooled, as the summary computes it
+    fixes += [(0.0, other[:1])] * 2
+    assert np.array_equal(live.respond(syst, 0.0)[0], position_response(syst, star_pixels(fixes)[0.0])[0])
