@@ -185,6 +185,7 @@ def test_combined_sigma_is_honest_when_the_calibration_acts_through_unequal_star
 HONESTY_SEEDS, HONESTY_SAMPLES, HONESTY_FALSE_RATE = tuple(range(1, 11)), 12, 1e-3
 
 
+@pytest.mark.slow   # ten small twin sessions: about 29 s of CPU
 def test_the_stated_sigma_is_honest_over_seeds_of_the_twin(tmp_path):
     """Over twin sessions of seeds 1-10 (field.honesty: the paper's field twin, four positions x
     3 samples, nominal device, no frames, no recording), the std of the true error divided by
