@@ -229,6 +229,7 @@ def test_example_device_files_load(path):
     assert None not in (devices.inclinometer, devices.met, devices.turntable)
 
 
+@pytest.mark.xdist_group("example-device-ports")   # binds the examples' ports, as docs/bench-guide.md's test
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_examples_against_the_bench_emulators(path):
     import tomllib

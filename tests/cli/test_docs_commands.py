@@ -167,9 +167,15 @@ def test_the_real_head_commands_name_options_their_command_has(page):
             assert opt in r.output, f"{page}: {line}: hil {' '.join(sub)} has no {opt}"
 
 
+#: A page whose service binds the examples' fixed ports (127.0.0.1:5301-5303) shares an xdist
+#: worker with the other test that does (tests/cli/test_cli_devices.py), so they never overlap.
+_PORTS = pytest.mark.xdist_group("example-device-ports")
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("page", pages())
+@pytest.mark.parametrize("page", [pytest.param(p, marks=_PORTS) if any(k == "service" for k, _ in page_commands(p))
+                                  else p for p in pages()])
 def test_every_docs_command_runs_as_printed(page, tmp_path, monkeypatch):
     for name in ("examples", "hil"):   # the pages name the repository's files from its root
         (tmp_path / name).symlink_to(ROOT / name)
