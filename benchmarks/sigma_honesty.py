@@ -10,9 +10,14 @@ The summary's ``combined.normalised_errors`` is the signed true error over the s
 over n seeds its standard deviation should be 1 within the chi distribution's 2-sigma band
 1 +- 2 / sqrt(2 (n - 1)) (``field.honesty.std_band``). A second table splits the true errors (astronomic, arcsec, east /
 north / azimuth) into the shares the twin's recorded draws explain, through the same response
-the sigma uses (:func:`field.uncertainty.combined_response`): the calibration (the true device,
-as the session.json ``truth.device`` records it, minus the device the session was solved with) and the refraction model
-error (``truth.session_draws``), and what is left beside the random part the fixes' scatter gives;
+the sigma uses (:func:`field.uncertainty.combined_response`, its azimuth re-referred to the
+combined vertical, d_A += tan(Phi) d_E, as :func:`field.uncertainty.combined_covariance` does): the
+calibration (the true device, as the session.json ``truth.device`` records it, minus the device
+the session was solved with) and the refraction model error (``truth.session_draws``); the
+turntable encoder's error (each position's mean of the recorded encoder angle minus the true
+table angle of samples.jsonl ``truth``, averaged over the positions: A0 = A - encoder takes it
+with its sign turned); and what is left beside the random part the fixes' scatter gives (its
+azimuth with the east part's tan(Phi) share);
 last, the mean chi-square of the positions' residuals against the stated errors
 (``combined.uncertainty.residual_check``) and how many sessions it rejects at 5 %.
 
@@ -76,10 +81,19 @@ def score(folder: Path) -> dict:
     refr = float(session.truth["session_draws"]["refraction_error_arcsec"])
     rnd = comb["uncertainty"]["random_sigma_arcsec"]
     check = comb["uncertainty"].get("residual_check") or {}
-    return {"ratio": ratio, "err": err, "device": k[:, : dc.size] @ dc,
+    tan_lat = math.tan(math.radians(comb["astronomic"]["lat_deg"]))
+    j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [tan_lat, 0.0, 1.0]])   # d_A += tan(Phi) d_E
+    enc: dict = {}
+    for line in session.samples():
+        if not line.refused and line.turntable_deg is not None and (line.truth or {}).get("turntable_deg") is not None:
+            d = (line.turntable_deg - line.truth["turntable_deg"] + 180.0) % 360.0 - 180.0
+            enc.setdefault(line.plan_turntable_deg, []).append(d * 3600.0)
+    enc_a0 = -float(np.mean([np.mean(v) for v in enc.values()])) if enc else 0.0
+    return {"ratio": ratio, "err": err, "device": j @ (k[:, : dc.size] @ dc),
             "chi2": (check.get("chi2", np.nan), check.get("dof", np.nan), check.get("p_value", np.nan)),
-            "refraction": k[:, -1] * refr if k.shape[1] > dc.size else np.zeros(3),
-            "random": np.array([rnd["east"], rnd["north"], rnd["azimuth0"]])}
+            "refraction": j @ (k[:, -1] * refr) if k.shape[1] > dc.size else np.zeros(3),
+            "encoder": np.array([0.0, 0.0, enc_a0]),
+            "random": np.array([rnd["east"], rnd["north"], math.hypot(rnd["azimuth0"], tan_lat * rnd["east"])])}
 
 
 def main(argv=None) -> int:
@@ -117,11 +131,12 @@ def main(argv=None) -> int:
     def rms(key):
         return np.sqrt(np.mean(np.array([r[key] for r in rows]) ** 2, axis=0))
 
-    left = np.sqrt(np.mean(np.array([r["err"] - r["device"] - r["refraction"] for r in rows]) ** 2, axis=0))
+    left = np.sqrt(np.mean(np.array([r["err"] - r["device"] - r["refraction"] - r["encoder"] for r in rows]) ** 2, axis=0))
     print("\ntrue error split by the twin's draws (rms over seeds, arcsec)")
     print(f"{'':34s}{'east':>7s}{'north':>7s}{'azim.':>7s}")
     for label, v in (("true error", rms("err")), ("calibration (true - solved-with dev.)", rms("device")),
-                     ("refraction model error", rms("refraction")), ("left after both", left),
+                     ("refraction model error", rms("refraction")), ("turntable encoder error", rms("encoder")),
+                     ("left after the three", left),
                      ("stated random part (fixes' scatter)", rms("random"))):
         print(f"{label:37s}" + "".join(f"{x:7.3f}" for x in v))
     chi = np.array([r["chi2"] for r in rows], float)

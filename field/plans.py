@@ -321,7 +321,8 @@ class Combined:
         self.random_cov = _random_cov(self.positions, self.design)[0]
         self.residual_check = _residual_check(self.positions, self.design, e @ s @ e.T)
         cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
-                                  self.azimuth0_deg, syst, self.bias_arcsec is not None, (k, s))
+                                  self.azimuth0_deg, syst, self.bias_arcsec is not None, (k, s),
+                                  n_positions=len(self.positions))
         self.sigma = sigma_dict(cov, self.lat_deg, self.lon_deg, height_m)
         self.geodetic_sigma = sigma_dict(geodetic_cov(cov, self.lat_deg, syst.deflection), self.geodetic["lat_deg"],
                                          self.geodetic["lon_deg"], height_m)
@@ -330,7 +331,7 @@ class Combined:
         j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])
         for p, r in zip(self.positions, per_position):
             pc = p.random_cov()
-            pc[2, 2] += float(r[2] @ s @ r[2]) + syst.reference ** 2
+            pc[2, 2] += float(r[2] @ s @ r[2]) + syst.reference ** 2 + syst.encoder ** 2
             p.sigma = sigma_dict(j @ pc @ j.T, p.lat_deg, p.lon_deg, height_m)
 
     def _as_dict(self) -> dict:

@@ -30,6 +30,9 @@ Three kinds of error, added as covariances (docs/field.md, "The combined estimat
    error of each position's own is added (over the twin's seeds that chi-square has the mean
    of its dof). The azimuth ``A0 = mean_p A0_p`` has
    ``s_A^2 = sum_p s_A,p^2 / (n_p P^2)``.
+   The turntable encoder's error at a standing position (the budget's ``turntable.encoder``:
+   its quantisation; constant over a position's fixes, so their scatter cannot see it) is in
+   each A0_p, independent between positions: ``s_enc^2 / P`` in A0.
 3. **The vertical's error turns the azimuth**: A is re-referred to the combined vertical, so
    ``d_A += tan(Phi) d_E`` (eq. 12's form), with the correlation it implies.
 
@@ -66,7 +69,8 @@ class Systematics:
     (xi, eta) of the deflection data; camera_cov: the cameras' parameter covariance (10 C x 10 C,
     :data:`calibration.model.CAMERA_PARAMS` per camera) and device: the device solved with, from
     which :func:`position_response` carries the calibration and refraction errors through the
-    stars each position used; reference: 1-sigma (arcsec) of the reference azimuth."""
+    stars each position used; reference: 1-sigma (arcsec) of the reference azimuth; encoder:
+    1-sigma (arcsec) of the turntable encoder's error at one standing position."""
 
     calibration: np.ndarray
     calibration_source: str
@@ -76,13 +80,14 @@ class Systematics:
     camera_cov: np.ndarray | None = None
     device: object = None
     reference: float = 0.0
+    encoder: float = 0.0
 
     def as_dict(self) -> dict:
         c = self.calibration
         return {"calibration_arcsec": {"b_rho": math.sqrt(c[0, 0]), "b_tau": math.sqrt(c[1, 1]),
                                        "azimuth": math.sqrt(c[2, 2]), "source": self.calibration_source},
                 "tilt_bias_arcsec": self.tilt_bias, "refraction_arcsec": self.refraction,
-                "deflection_data_arcsec": list(self.deflection)}
+                "deflection_data_arcsec": list(self.deflection), "encoder_arcsec": self.encoder}
 
 
 def _rms(src) -> float:
@@ -412,7 +417,8 @@ def session_systematics(session, budget=None) -> Systematics:
     effect[2, 2] += ref_sigma ** 2   # the gauge's reference azimuth: its survey error is in every azimuth
     return Systematics(effect, source, budget["tilt.bias"].expected_std,
                        budget["refraction.model"].expected_std,
-                       (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])), cov, device, ref_sigma)
+                       (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])), cov, device, ref_sigma,
+                       _rms(budget["turntable.encoder"]))
 
 
 def _metres_per_arcsec(lat_deg: float, lon_deg: float, h: float = 0.0) -> float:
@@ -440,17 +446,18 @@ def geodetic_cov(cov: np.ndarray, lat_deg: float, deflection: tuple[float, float
 
 
 def combined_covariance(random_u: np.ndarray, var_a: float, lat_deg: float, az0_deg: float, syst: Systematics,
-                        bias_estimated: bool, shared: tuple) -> np.ndarray:
+                        bias_estimated: bool, shared: tuple, n_positions: int = 1) -> np.ndarray:
     """(3, 3) astronomic covariance of (d_E, d_N, d_A) arcsec^2 (module docstring).
 
     random_u: (2, 2) random covariance of the plumb line (E, N); var_a: random variance of the
     azimuth of X_B at turntable 0; bias_estimated: the plan separates the bias (>= 2 positions);
     shared: (K, S) of :func:`combined_response`, the calibration and refraction errors carried
-    through the stars each position used."""
+    through the stars each position used; n_positions: the positions A0 is the mean of (each
+    holds its own encoder error, syst.encoder)."""
     k, s = shared
     c = k @ s @ k.T
     c[:2, :2] += random_u
-    c[2, 2] += var_a + syst.reference ** 2
+    c[2, 2] += var_a + syst.reference ** 2 + syst.encoder ** 2 / max(int(n_positions), 1)
     if not bias_estimated:
         rot = _body_to_en(az0_deg)
         c[:2, :2] += rot @ (np.eye(2) * syst.tilt_bias ** 2) @ rot.T

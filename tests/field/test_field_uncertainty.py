@@ -22,9 +22,10 @@ from hil.units import ARCSEC
 LAT, LON, AZ0 = 43.8, 125.4, 30.0
 
 
-def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10, shared=None):
+def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10, shared=None, encoder=None):
     """A four-position session's combined estimate; shared: (4, 2) east / north error (arcsec)
-    of each position's fixes from a shared source."""
+    of each position's fixes from a shared source; encoder: (4,) error (arcsec) of the encoder
+    angle at each position (None: the encoder reads the plan angle)."""
     angles = np.repeat([0.0, 90.0, 180.0, 270.0], n)
     az = AZ0 + angles
     x, y, up = level_axes(np.full(angles.size, LAT), np.full(angles.size, LON), az)
@@ -38,7 +39,8 @@ def _session(rng, per_fix=1.0, per_position=0.3, bias=(4.0, -3.0), n=10, shared=
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     lat, lon = lat_lon_deg(u)
     az_fix = az + rng.normal(0.0, 1.0, angles.size) / 3600.0
-    return combine(lat, lon, az_fix, angles)
+    theta = None if encoder is None else angles + np.repeat(encoder, n) / 3600.0
+    return combine(lat, lon, az_fix, angles, theta)
 
 
 @pytest.mark.parametrize("per_position", [0.0, 0.3])
@@ -251,3 +253,50 @@ def test_the_live_responses_are_kept_while_the_stars_keep_their_proportions_and_
     live.exact()   # ... until the end: every star pooled, as the summary computes it
     fixes += [(0.0, other[:1])] * 2
     assert np.array_equal(live.respond(syst, 0.0)[0], position_response(syst, star_pixels(fixes)[0.0])[0])
+
+
+def test_the_azimuth_sigma_holds_each_positions_encoder_error():
+    """An encoder error of each standing position (uniform +-1.5", 0.87" 1-sigma: large against
+    the 0.16" the fixes' noise leaves in a position's azimuth, so the test can see it) is in A0
+    with 1-sigma s / sqrt(4). With it stated (Systematics.encoder) the azimuth's ratio std is in
+    the four-sigma band of 200 draws, without it far above (measured: 0.95 and 1.84)."""
+    rng = np.random.default_rng(12)
+    s_enc = 3.0 / math.sqrt(12.0)
+    systs = (Systematics(np.zeros((3, 3)), "none", 4.2, 0.5, (0.7, 0.7), encoder=s_enc),
+             Systematics(np.zeros((3, 3)), "none", 4.2, 0.5, (0.7, 0.7)))
+    ratios = []
+    for _ in range(200):
+        c = _session(rng, per_position=0.0, encoder=rng.uniform(-1.5, 1.5, 4))
+        err = ((c.azimuth0_deg - AZ0 + 180.0) % 360.0 - 180.0) * 3600.0
+        row = []
+        for syst in systs:
+            c.attach_sigma(syst)
+            row.append(err / c.sigma["azimuth_arcsec"])
+        ratios.append(row)
+    std = np.std(np.array(ratios), axis=0, ddof=1)
+    band = 4.0 / math.sqrt(2.0 * (len(ratios) - 1))
+    assert abs(std[0] - 1.0) < band, std
+    assert std[1] > 1.0 + band, std
+
+
+def test_the_budget_states_the_twins_encoder_error_at_a_standing_position():
+    """The paper budget's turntable.encoder (uniform within half the twin's 1" count: 1/sqrt(12)")
+    is what the twin's encoder (mocks.world) reads off the table, over the four-position plan's
+    mean: over 400 seeds its variance is s^2 / 4 within four of its standard errors (from the
+    data's fourth moment: the errors are not normal; measured 0.0221 against 0.0208 arcsec^2,
+    standard error 0.0014)."""
+    from hil.budget import load_budget
+    from mocks.world import World, WorldSettings
+
+    s_enc = load_budget()["turntable.encoder"].expected_std
+    assert s_enc == pytest.approx(1.0 / math.sqrt(12.0), rel=1e-12)
+    means = []
+    for seed in range(400):
+        table, t, errs = World(WorldSettings(), seed).turntable, 0.0, []
+        for angle in (0.0, 90.0, 180.0, 270.0):
+            t += table.command(t, angle) + 1.0
+            errs.append(((table.encoder_deg(t) - table.table_deg(t) + 180.0) % 360.0 - 180.0) * 3600.0)
+        means.append(np.mean(errs))
+    d2 = (np.array(means) - np.mean(means)) ** 2
+    se = math.sqrt(np.var(d2) / d2.size)
+    assert abs(d2.mean() - s_enc ** 2 / 4) < 4.0 * se, (d2.mean(), s_enc ** 2 / 4, se)
