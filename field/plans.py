@@ -313,7 +313,7 @@ class Combined:
         carried through the stars each position used (``pixels``:
         :func:`field.uncertainty.star_pixels`; None: every camera's whole field; or ``respond``,
         the live view's responses kept between updates, :class:`field.uncertainty.LiveResponses`)."""
-        from field.uncertainty import combined_covariance, combined_response, geodetic_cov, sigma_dict
+        from field.uncertainty import combined_covariance, combined_response, encoder_variance, geodetic_cov, sigma_dict
 
         pinv = None if self.design is None else np.linalg.pinv(self.design[0])
         k, s, per_position, e = combined_response(syst, self.positions, pixels, pinv, respond)
@@ -322,7 +322,7 @@ class Combined:
         self.residual_check = _residual_check(self.positions, self.design, e @ s @ e.T)
         cov = combined_covariance(self.random_cov[:2, :2], float(self.random_cov[2, 2]), self.lat_deg,
                                   self.azimuth0_deg, syst, self.bias_arcsec is not None, (k, s),
-                                  n_positions=len(self.positions))
+                                  angles_deg=[p.angle_deg for p in self.positions])
         self.sigma = sigma_dict(cov, self.lat_deg, self.lon_deg, height_m)
         self.geodetic_sigma = sigma_dict(geodetic_cov(cov, self.lat_deg, syst.deflection), self.geodetic["lat_deg"],
                                          self.geodetic["lon_deg"], height_m)
@@ -331,7 +331,7 @@ class Combined:
         j = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [t, 0.0, 1.0]])
         for p, r in zip(self.positions, per_position):
             pc = p.random_cov()
-            pc[2, 2] += float(r[2] @ s @ r[2]) + syst.reference ** 2 + syst.encoder ** 2
+            pc[2, 2] += float(r[2] @ s @ r[2]) + syst.reference ** 2 + encoder_variance(syst, [p.angle_deg])
             p.sigma = sigma_dict(j @ pc @ j.T, p.lat_deg, p.lon_deg, height_m)
 
     def _as_dict(self) -> dict:

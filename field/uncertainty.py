@@ -32,7 +32,11 @@ Three kinds of error, added as covariances (docs/field.md, "The combined estimat
    ``s_A^2 = sum_p s_A,p^2 / (n_p P^2)``.
    The turntable encoder's error at a standing position (the budget's ``turntable.encoder``:
    its quantisation; constant over a position's fixes, so their scatter cannot see it) is in
-   each A0_p, independent between positions: ``s_enc^2 / P`` in A0.
+   each A0_p, independent between positions: ``s_enc^2 / P`` in A0. Its periodic error (the
+   budget's ``turntable.encoder_harmonic_k``, a function of the table angle, the same at every
+   position) is in A0 as far as the plan's angles leave it: none of harmonics 1 and 2 over
+   four equally spaced positions, harmonic 2 over a reversal, all of it with one position
+   (:func:`encoder_variance`); each position's own A0_p has all of it.
 3. **The vertical's error turns the azimuth**: A is re-referred to the combined vertical, so
    ``d_A += tan(Phi) d_E`` (eq. 12's form), with the correlation it implies.
 
@@ -70,7 +74,9 @@ class Systematics:
     :data:`calibration.model.CAMERA_PARAMS` per camera) and device: the device solved with, from
     which :func:`position_response` carries the calibration and refraction errors through the
     stars each position used; reference: 1-sigma (arcsec) of the reference azimuth; encoder:
-    1-sigma (arcsec) of the turntable encoder's error at one standing position."""
+    1-sigma (arcsec) of the turntable encoder's quantisation at one standing position;
+    encoder_harmonics: 1-sigma (arcsec) of each quadrature component of the encoder's periodic
+    error, harmonics k = 1, 2, ... (:func:`encoder_variance`)."""
 
     calibration: np.ndarray
     calibration_source: str
@@ -81,13 +87,32 @@ class Systematics:
     device: object = None
     reference: float = 0.0
     encoder: float = 0.0
+    encoder_harmonics: tuple[float, ...] = ()
 
     def as_dict(self) -> dict:
         c = self.calibration
         return {"calibration_arcsec": {"b_rho": math.sqrt(c[0, 0]), "b_tau": math.sqrt(c[1, 1]),
                                        "azimuth": math.sqrt(c[2, 2]), "source": self.calibration_source},
                 "tilt_bias_arcsec": self.tilt_bias, "refraction_arcsec": self.refraction,
-                "deflection_data_arcsec": list(self.deflection), "encoder_arcsec": self.encoder}
+                "deflection_data_arcsec": list(self.deflection), "encoder_arcsec": self.encoder,
+                "encoder_harmonics_arcsec": list(self.encoder_harmonics)}
+
+
+def encoder_variance(syst: Systematics, angles_deg) -> float:
+    """Variance (arcsec^2) of the turntable encoder's error in the mean of the azimuths of X_B at
+    turntable 0 over standing positions at table angles ``angles_deg`` (one per position).
+
+    The quantisation (syst.encoder, one rounding error a position, independent between
+    positions) adds ``syst.encoder^2 / P``. The periodic error ``sum_k a_k sin(k theta + phase_k)``
+    is the same function at every position: with quadrature components of standard deviation
+    ``s_k`` (syst.encoder_harmonics) its mean over the positions has variance
+    ``s_k^2 |mean_p exp(i k theta_p)|^2``: 0 for P equally spaced positions and every k that is
+    not a multiple of P, ``s_k^2`` for one position."""
+    theta = np.radians(np.asarray(angles_deg, dtype=float).reshape(-1))
+    var = syst.encoder ** 2 / max(theta.size, 1)
+    for k, s_k in enumerate(syst.encoder_harmonics, start=1):
+        var += s_k ** 2 * abs(np.mean(np.exp(1j * k * theta))) ** 2 if theta.size else s_k ** 2
+    return float(var)
 
 
 def _rms(src) -> float:
@@ -418,7 +443,8 @@ def session_systematics(session, budget=None) -> Systematics:
     return Systematics(effect, source, budget["tilt.bias"].expected_std,
                        budget["refraction.model"].expected_std,
                        (_rms(budget["deflection.xi"]), _rms(budget["deflection.eta"])), cov, device, ref_sigma,
-                       _rms(budget["turntable.encoder"]))
+                       _rms(budget["turntable.encoder"]),
+                       tuple(_rms(budget[f"turntable.encoder_harmonic_{k}"]) for k in (1, 2)))
 
 
 def _metres_per_arcsec(lat_deg: float, lon_deg: float, h: float = 0.0) -> float:
@@ -446,18 +472,18 @@ def geodetic_cov(cov: np.ndarray, lat_deg: float, deflection: tuple[float, float
 
 
 def combined_covariance(random_u: np.ndarray, var_a: float, lat_deg: float, az0_deg: float, syst: Systematics,
-                        bias_estimated: bool, shared: tuple, n_positions: int = 1) -> np.ndarray:
+                        bias_estimated: bool, shared: tuple, angles_deg=(0.0,)) -> np.ndarray:
     """(3, 3) astronomic covariance of (d_E, d_N, d_A) arcsec^2 (module docstring).
 
     random_u: (2, 2) random covariance of the plumb line (E, N); var_a: random variance of the
     azimuth of X_B at turntable 0; bias_estimated: the plan separates the bias (>= 2 positions);
     shared: (K, S) of :func:`combined_response`, the calibration and refraction errors carried
-    through the stars each position used; n_positions: the positions A0 is the mean of (each
-    holds its own encoder error, syst.encoder)."""
+    through the stars each position used; angles_deg: the table angles of the positions A0 is
+    the mean of (the encoder's error in that mean: :func:`encoder_variance`)."""
     k, s = shared
     c = k @ s @ k.T
     c[:2, :2] += random_u
-    c[2, 2] += var_a + syst.reference ** 2 + syst.encoder ** 2 / max(int(n_positions), 1)
+    c[2, 2] += var_a + syst.reference ** 2 + encoder_variance(syst, angles_deg)
     if not bias_estimated:
         rot = _body_to_en(az0_deg)
         c[:2, :2] += rot @ (np.eye(2) * syst.tilt_bias ** 2) @ rot.T

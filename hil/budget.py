@@ -81,6 +81,12 @@ SOURCES: dict[str, SourceSpec] = {
     "refraction.model": SourceSpec("angle", 60.0, "session", "refraction model error at 45 deg elevation (item B)"),
     "turntable.encoder": SourceSpec("angle", 60.0, "position",
                                     "turntable encoder's error at a standing position, its quantisation (not in Table 1)"),
+    "turntable.encoder_harmonic_1": SourceSpec("angle", 60.0, "session",
+                                               "turntable encoder's periodic error, harmonic 1 of the table angle: "
+                                               "each quadrature component (not in Table 1)"),
+    "turntable.encoder_harmonic_2": SourceSpec("angle", 60.0, "session",
+                                               "turntable encoder's periodic error, harmonic 2 of the table angle: "
+                                               "each quadrature component (not in Table 1)"),
     "device.focal_length": SourceSpec("length", 1.0, "session", "focal length calibration error per camera"),
     "device.principal_point": SourceSpec("pixel", 20.0, "session", "principal point error per camera and axis"),
     "device.k1": SourceSpec("ratio", 1.0, "session", "radial distortion k1 error per camera"),

@@ -96,6 +96,11 @@ class Readings:
         object.__setattr__(self, "lat_range_deg", (lo, hi))
 
 
+#: Budget sources the Monte Carlo does not simulate: its turntable angles are exact, so the
+#: encoder's quantisation and periodic error are the field sigma's alone (field.uncertainty).
+NOT_SIMULATED = frozenset({"turntable.encoder", "turntable.encoder_harmonic_1", "turntable.encoder_harmonic_2"})
+
+
 @dataclass(frozen=True)
 class Scenario:
     """Everything one Monte Carlo run needs (picklable, so Dask workers can run it).
@@ -141,8 +146,9 @@ class Scenario:
         return replace(self, **changes)
 
     def on(self, key: str) -> bool:
-        """True when the budget's source ``key`` adds an error."""
-        return self.budget[key].distribution != "none"
+        """True when the budget's source ``key`` adds an error to the simulated fixes (never for
+        :data:`NOT_SIMULATED`)."""
+        return key not in NOT_SIMULATED and self.budget[key].distribution != "none"
 
 
 @dataclass

@@ -279,24 +279,36 @@ def test_the_azimuth_sigma_holds_each_positions_encoder_error():
     assert std[1] > 1.0 + band, std
 
 
-def test_the_budget_states_the_twins_encoder_error_at_a_standing_position():
-    """The paper budget's turntable.encoder (uniform within half the twin's 1" count: 1/sqrt(12)")
-    is what the twin's encoder (mocks.world) reads off the table, over the four-position plan's
-    mean: over 400 seeds its variance is s^2 / 4 within four of its standard errors (from the
-    data's fourth moment: the errors are not normal; measured 0.0221 against 0.0208 arcsec^2,
-    standard error 0.0014)."""
+@pytest.mark.parametrize("angles", [(0.0,), (0.0, 180.0), (0.0, 90.0, 180.0, 270.0), (30.0, 150.0, 270.0)],
+                         ids=["single", "reversal", "four-position", "three-at-120"])
+def test_the_budget_states_the_twins_encoder_error_in_a_plans_mean(angles):
+    """The paper budget's encoder terms (the 1" count's quantisation, uniform within half of it:
+    1/sqrt(12)"; the periodic error's harmonics 1 and 2, quadrature components of 2"/sqrt(2) and
+    0.5"/sqrt(2)) are what the twin's encoder (mocks.world) reads off the table, in the mean of
+    a plan's positions: over 400 seeds (each a new phase of the harmonics and new rounding) the
+    variance of that mean is field.uncertainty.encoder_variance within four of its standard
+    errors (from the data's fourth moment: the errors are not normal). Four-position: the
+    quantisation alone, s^2 / 4 (measured 0.0221 against 0.0208 arcsec^2, standard error
+    0.0014); one position: everything, 2.21 arcsec^2; a reversal: harmonic 2 stays; three
+    positions 120 deg apart cancel both harmonics."""
+    from field.uncertainty import encoder_variance
     from hil.budget import load_budget
     from mocks.world import World, WorldSettings
 
-    s_enc = load_budget()["turntable.encoder"].expected_std
+    budget = load_budget()
+    s_enc = budget["turntable.encoder"].expected_std
     assert s_enc == pytest.approx(1.0 / math.sqrt(12.0), rel=1e-12)
+    harmonics = tuple(budget[f"turntable.encoder_harmonic_{k}"].expected_std for k in (1, 2))
+    assert harmonics == pytest.approx((2.0 / math.sqrt(2.0), 0.5 / math.sqrt(2.0)), rel=1e-12)
+    want = encoder_variance(Systematics(np.zeros((3, 3)), "", 0.0, 0.0, (0.0, 0.0), encoder=s_enc,
+                                        encoder_harmonics=harmonics), angles)
     means = []
     for seed in range(400):
         table, t, errs = World(WorldSettings(), seed).turntable, 0.0, []
-        for angle in (0.0, 90.0, 180.0, 270.0):
+        for angle in angles:
             t += table.command(t, angle) + 1.0
             errs.append(((table.encoder_deg(t) - table.table_deg(t) + 180.0) % 360.0 - 180.0) * 3600.0)
         means.append(np.mean(errs))
     d2 = (np.array(means) - np.mean(means)) ** 2
     se = math.sqrt(np.var(d2) / d2.size)
-    assert abs(d2.mean() - s_enc ** 2 / 4) < 4.0 * se, (d2.mean(), s_enc ** 2 / 4, se)
+    assert abs(d2.mean() - want) < 4.0 * se, (d2.mean(), want, se)
