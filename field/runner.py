@@ -102,7 +102,9 @@ class RunConfig:
     sample's frames to the recording (0: none; 1: all); jpeg_quality: of the recorded frames;
     recording: write session.rrd; reserve_bytes: free space kept on the disk (the run stops
     before going below it); queue_samples: samples in flight between threads;
-    writer_timeout_s: how long the end of a run waits for the writer (a disk that hangs).
+    writer_timeout_s: how long the end of a run waits for the writer (a disk that hangs);
+    figures: draw the summary's two figures at the end of the run (False: summary.json says they
+    were not drawn; ``hil field report`` draws them later, the numbers are the same).
     """
 
     samples: int = 1000
@@ -121,6 +123,7 @@ class RunConfig:
     move_timeout_s: float = 120.0
     frame_timeout_s: float = 5.0
     writer_timeout_s: float = 120.0
+    figures: bool = True
 
     def check(self) -> None:
         """ValueError naming the first bad setting."""
@@ -870,7 +873,7 @@ def run_session(devices: DeviceSet, out, *, device: Device, config: RunConfig | 
     with run.requests:  # until the summary is written: a Ctrl-C while finishing must not lose it
         view.start(first + len(angles), plan)
         run.take(state.unsolved if state is not None else (), session if state is not None else None)
-        _write_results(writer, result, summ)
+        _write_results(writer, result, summ, figures=config.figures)
     return result
 
 
@@ -1050,11 +1053,11 @@ def _hand_over(records: RecordWriter, job: _Job, result: RunResult, timeout_s: f
     result.not_recorded_samples.append(int(job.line["sample"]))
 
 
-def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
-    """session.json's run result and the summary; a failure to write them is a fault of the
-    run (the summary is still returned in ``result.summary`` when it could be built). A
-    recording that lacks recorded samples is a fault too. Both files end up saying the same
-    as ``result``."""
+def _write_results(writer: SessionWriter, result: RunResult, summ, figures: bool = True) -> None:
+    """session.json's run result and the summary (with its figures when ``figures``); a failure
+    to write them is a fault of the run (the summary is still returned in ``result.summary`` when
+    it could be built). A recording that lacks recorded samples is a fault too. Both files end up
+    saying the same as ``result``."""
     if any("did not finish" in f for f in result.faults):
         return
     runs = list(writer.meta.get("field", {}).get("runs", []))
@@ -1069,7 +1072,7 @@ def _write_results(writer: SessionWriter, result: RunResult, summ) -> None:
     put_meta()
     n_faults = len(result.faults)
     try:
-        result.summary = summ.write_summary(result.folder)
+        result.summary = summ.write_summary(result.folder, figures=figures)
     except summ.SummaryNotWritten as exc:
         result.summary = exc.summary
         result.faults.append(f"summary: {exc}; 'hil field report {result.folder}' writes it when there is room")

@@ -595,6 +595,8 @@ def format_table(s: dict) -> str:
         lines += ["", f"run: {run.get('elapsed_s', nan):.1f} s, trigger lateness p50 {lat.get('p50_ms', nan):.2f} ms"
                       f" p99 {lat.get('p99_ms', float('nan')):.2f} ms max {lat.get('max_ms', float('nan')):.2f} ms"
                       + (f"; stopped: {run['stopped']}" if run.get("stopped") else "")]
+    if s.get("figures_not_drawn"):
+        lines.append(f"figures: {s['figures_not_drawn']}")
     p = PAPER_FIELD["run 2"]
     lines.append(f"paper (section 5, run 2): position M {p['position_m'][0]} m (MS {p['position_m'][1]} m), "
                  f"azimuth M {p['azimuth_arcsec'][0]}\" (MS {p['azimuth_arcsec'][1]}\")")
@@ -793,17 +795,24 @@ def plot_figures(tab: FixTable, signed: dict, summary: dict, dest) -> list[Path]
     return paths
 
 
-def write_summary(session_folder, fixes_path=None, dest=None) -> dict:
+#: summary.json's ``figures_not_drawn`` when a run was asked for no figures (``--no-figures``).
+FIGURES_NOT_DRAWN = "not asked for (--no-figures); 'hil field report' draws them"
+
+
+def write_summary(session_folder, fixes_path=None, dest=None, figures: bool = True) -> dict:
     """Build the summary of a session and write summary.json, summary.txt and the figures into
     ``dest`` (default: the session folder). Returns the summary. SummaryNotWritten (a
     WriteError, with the summary) when a file cannot be written: disk full, read-only; the
-    figures are left out first, and no half-written file stays."""
+    figures are left out first, and no half-written file stays. ``figures=False``: no figures
+    are drawn (summary.json says so in ``figures_not_drawn``); the numbers are the same."""
     summary, tab, errs = summarize(session_folder, fixes_path)
     dest = Path(dest) if dest is not None else Path(session_folder)
     summary["figures"] = []
+    if not figures:
+        summary["figures_not_drawn"] = FIGURES_NOT_DRAWN
     figure_error = None
     try:
-        if len(tab):
+        if len(tab) and figures:
             summary["figures"] = [str(p) for p in plot_figures(tab, errs["signed"], summary, dest)]
     except OSError as exc:
         for name in (FIG9, FIG10):

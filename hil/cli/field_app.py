@@ -114,11 +114,12 @@ _SESSION_OPTIONS = ("out_dir", "calibration", "samples", "rate", "plan", "clock"
                     "frames", "full_every", "overwrite")
 
 
-def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: Optional[bool], view):
+def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: Optional[bool], view, figures: bool = True):
     """``--resume FOLDER``: the twin's session made again from session.json, or a real head's
     with the connections of ``--device`` (default: the session's own device file). The session
-    decides which: ``--real`` on a twin's session and ``--mock`` on a real head's are refused."""
-    from field.runner import run_session
+    decides which: ``--real`` on a twin's session and ``--mock`` on a real head's are refused.
+    ``figures``: whether this run draws the summary's figures (not a setting of the session)."""
+    from field.runner import RunConfig, run_session
     from field.twin import resume_twin_session
     from hil.errors import SessionError
     from hil.session import Session
@@ -141,7 +142,7 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: Opti
     if is_twin:
         console.print(f"resuming the twin session {folder} (its seed, bias and faults; the fast clock)", highlight=False,
                       markup=False)
-        return resume_twin_session(folder, view=view)
+        return resume_twin_session(folder, view=view, config=RunConfig(figures=figures))
     head = load_or_none(device) or session.device()
     if not head.tables.get("connections"):
         raise ValueError(f"{folder} is a real head's session: --resume needs the head's device file with its "
@@ -151,7 +152,8 @@ def _resume(ctx: typer.Context, folder: Path, device: Optional[Path], mock: Opti
     try:
         console.print(f"resuming {folder} with the devices of {head.source or 'the session device file'}",
                       highlight=False, markup=False)
-        return run_session(devices, folder, device=session.device(), view=view, resume=True)
+        return run_session(devices, folder, device=session.device(), view=view, resume=True,
+                           config=RunConfig(figures=figures))
     finally:
         devices.close()
 
@@ -202,6 +204,9 @@ def run(
                                                   "file's 'full_every', else 100)."),
     overwrite: bool = typer.Option(False, "--overwrite", help=OVERWRITE_HELP),
     live: bool = typer.Option(True, "--live/--no-live", help="Live console view."),
+    figures: bool = typer.Option(True, "--figures/--no-figures",
+                                 help="Draw the summary's two figures at the end (--no-figures: the summary says "
+                                      "they were not drawn; 'hil field report' draws them later)."),
     json_out: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
 ):
     """Take, solve and record a field session (Ctrl-C ends it cleanly with its summary)."""
@@ -215,11 +220,11 @@ def run(
         if (out_dir is None) == (resume is None):
             raise ValueError("give --out FOLDER for a new session, or --resume FOLDER to continue one")
         if resume is not None:
-            result = _resume(ctx, resume, device, mock, view)
+            result = _resume(ctx, resume, device, mock, view, figures)
         else:
             config = RunConfig(samples=samples, rate_hz=rate, plan=plan, tilt_reads=tilt_reads,
                                frame_every=1 if all_frames else frames_every, recording=recording, overwrite=overwrite,
-                               frame_png=png, frames=frames, full_every=full_every)
+                               frame_png=png, frames=frames, full_every=full_every, figures=figures)
             result = _new_run(ctx, out_dir, config, device, mock, calibration, clock, seed, budget, bias, fault, site,
                               dov, true_dov, reference_azimuth, view)
     except KeyboardInterrupt:
