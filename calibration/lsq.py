@@ -14,7 +14,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.optimize import least_squares, minimize
 
 from calibration.model import CalibrationModel, StarObs
 from calibration.options import CalibrationError, FitOptions
@@ -59,6 +58,8 @@ def estimate_noise(obs: StarObs, du: np.ndarray, dv: np.ndarray, mask: np.ndarra
             var = np.exp(2 * t[0]) * s2 + np.exp(2 * t[1])
             return float(np.sum(np.log(var) + r2 / (2.0 * var)))
 
+        from scipy.optimize import minimize  # here, as least_squares below: a field run imports this module, never fits
+
         start = np.log([max(math.sqrt(np.mean(r2) / 2.0 / max(np.mean(s2), 1e-12)), 1e-3), 0.02])
         best = minimize(nll, start, method="Nelder-Mead", options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 2000})
         a[i], c[i] = np.exp(best.x) * math.sqrt(dof_factor)
@@ -101,6 +102,8 @@ def solve_lsq(model: CalibrationModel, obs: StarObs, sigma: np.ndarray, x0: np.n
     ``scipy.optimize.least_squares`` (trf, finite differences over the sparse Jacobian
     structure, LSMR trust-region steps). ``tol``: its ftol and xtol (1e-12 for a final fit,
     looser for a robust fit that only starts the next one)."""
+    from scipy.optimize import least_squares
+
     t0 = time.perf_counter()
     res = least_squares(model.residuals, x0, jac_sparsity=model.sparsity(obs), method="trf", loss=loss,
                         f_scale=f_scale, x_scale="jac", tr_solver="lsmr", xtol=tol, ftol=tol, gtol=1e-10,

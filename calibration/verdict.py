@@ -32,8 +32,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from scipy.stats import chi2 as chi2_dist
-
 from calibration.model import PP_PRIOR_PX
 
 PASS, WARN, FAIL = "PASS", "WARN", "FAIL"
@@ -95,6 +93,8 @@ class Verdict:
 def ratio_limit(p: float, cameras: int, modes: int = CROSSVAL_MODES) -> float:
     """The cross-validation ratio a right covariance exceeds in one of ``cameras`` cameras with
     probability ``p``: the (1 - p / cameras) quantile of ``sqrt(chi2_modes / modes)``."""
+    from scipy.stats import chi2 as chi2_dist  # here: scipy.stats costs ~0.5 s to import, and a field run never judges
+
     return math.sqrt(chi2_dist.ppf(1.0 - p / max(cameras, 1), modes) / modes)
 
 
