@@ -1,14 +1,16 @@
 """README examples run as printed: every line of the README's command block (section "The
-command line") is run, in that order, in one empty folder, and must exit 0 and write what it
-promises.
+command line") is run, in that order, and must exit 0 and write what it promises. The block runs
+as a few chains (:data:`CHAINS`), each in an empty folder of its own and a test of its own, so that
+a parallel run spreads them over its workers: a chain holds the lines that need what the lines
+before them wrote.
 
 The rule for the size (the README states it under the block): ``hil field calibrate`` gets
 ``--positions 4 --frames 5``, so does ``hil calibrate plan``, ``hil field run`` gets
 ``--samples 8``, ``hil capture`` ``--samples 4`` (replacing the printed count) and ``hil
 montecarlo paper`` ``--trials 200 --no-diagnosis --no-alternatives``; nothing else is changed.
 Lines that are not run: ``python -m mocks.bench`` (the emulators serve until stopped; their
-own tests are tests/mocks). The test fails when the block gains a line it does not know, so
-that every new example is run too.
+own tests are tests/mocks). The tests fail when the block gains a line they do not know (in no
+chain), so that every new example is run too.
 """
 
 from __future__ import annotations
@@ -50,6 +52,22 @@ PROMISED = {
 }
 
 
+#: The block's lines in chains that run apart, each in its own folder, in the README's order: a
+#: line is in the chains whose heads its words start with. Each line needs only what the lines
+#: before it in its chain wrote. ``hil solve night-01 s1`` needs the field session and the
+#: capture, so the capture line runs in the field chain too (4 samples, :data:`REPEATED`).
+CHAINS = {
+    "field": [("field", "calibrate"), ("field", "run"), ("field", "report"), ("field", "replay"), ("capture",),
+              ("solve", "night-01")],
+    "capture": [("capture",), ("solve", "s1"), ("platesolve",)],
+    "calibrate": [("calibrate", "plan"), ("calibrate", "capture"), ("calibrate", "solve"), ("calibrate", "report")],
+    "devices": [("--help",), ("check",), ("devices", "list")],
+    "montecarlo": [("montecarlo", "paper")],
+}
+#: Lines run in more than one chain (by their heads), each the prerequisite of a later line there.
+REPEATED = {("capture",)}
+
+
 def readme_commands() -> list[str]:
     """The lines of the README's command block, without their comments."""
     text = (ROOT / "README.md").read_text(encoding="utf-8")
@@ -70,6 +88,15 @@ def small(words: list[str]) -> list[str]:
     return words
 
 
+def _starts(words: list[str], head: tuple) -> bool:
+    return tuple(words[1:1 + len(head)]) == head
+
+
+def chain_lines(name: str) -> list[str]:
+    """The README lines of chain ``name``, in the README's order."""
+    return [line for line in readme_commands() if any(_starts(shlex.split(line), h) for h in CHAINS[name])]
+
+
 def _key(words: list[str]):
     for table in (PROMISED, SMALL):
         for head in sorted(table, key=len, reverse=True):
@@ -87,20 +114,27 @@ def test_the_readme_block_is_parsed():
         assert not any(c in line for c in "[]|<>") and "FILE" not in line, f"not a runnable line: {line}"
     assert small(shlex.split("hil field run --mock --samples 1000 --out x")) == \
         ["hil", "field", "run", "--mock", "--out", "x", "--samples", "8"]
+    not_run = [line for line in lines if any(tuple(shlex.split(line)[:len(h)]) == h for h in NOT_RUN)]
+    assert not_run == ["python -m mocks.bench examples/head-uvc-ags-wxt536-esp301.toml"]
+    # every other line is in a chain, and in one only but for the listed prerequisites
+    for line in lines:
+        if line in not_run:
+            continue
+        words = shlex.split(line)
+        chains = [name for name, heads in CHAINS.items() if any(_starts(words, h) for h in heads)]
+        repeated = any(_starts(words, h) for h in REPEATED)
+        assert chains and (len(chains) == 1 or repeated), f"{line}: in the chains {chains}"
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(2400)  # some 15 commands, two calibrations among them: minutes on a busy 2-core machine
-def test_every_readme_command_runs_as_printed(tmp_path):
+@pytest.mark.timeout(1800)  # the field chain: a calibration, a session, a replay; minutes on a busy 2-core machine
+@pytest.mark.parametrize("chain", sorted(CHAINS))
+def test_every_readme_command_runs_as_printed(tmp_path, chain):
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    ran = []
-    for line in readme_commands():
-        words = shlex.split(line)
-        skip = next((why for head, why in NOT_RUN.items() if tuple(words[:len(head)]) == head), None)
-        if skip:
-            ran.append(("not run", line))
-            continue
-        words = small(words)
+    lines = chain_lines(chain)
+    assert lines, f"no README line in the chain {chain}"
+    for line in lines:
+        words = small(shlex.split(line))
         cmd = [str(HIL)] + words[1:]
         t0 = time.monotonic()
         r = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=900)
@@ -116,6 +150,5 @@ def test_every_readme_command_runs_as_printed(tmp_path):
             folders = [w for w in words[2:] if (tmp_path / w / "samples.jsonl").is_file()]
             recorded = sum(len((tmp_path / w / "samples.jsonl").read_text().splitlines()) for w in folders)
             assert folders and len(fixes) == recorded and all(f["ok"] for f in fixes)
-        ran.append(("ran", line))
-    assert [line for how, line in ran if how == "not run"] == ["python -m mocks.bench examples/head-uvc-ags-wxt536-esp301.toml"]
-    assert json.loads((tmp_path / "night-01" / "summary.json").read_text())["fixes_solved"] == 8
+    if chain == "field":
+        assert json.loads((tmp_path / "night-01" / "summary.json").read_text())["fixes_solved"] == 8
