@@ -151,11 +151,12 @@ def start_cli(args: list[str], **kw) -> subprocess.Popen:
                             stderr=subprocess.PIPE, **kw)
 
 
-def start_realtime(out: Path, samples: int, *extra: str) -> subprocess.Popen:
+def start_realtime(out: Path, samples: int, *extra: str, figures: bool = False) -> subprocess.Popen:
     """A real-time twin session at 5 Hz in a subprocess (it is stopped in mid-run, whatever the
-    machine's speed)."""
+    machine's speed); ``figures``: the summary's figures drawn at its end (``--no-figures``
+    unless asked: only the numbers are checked)."""
     return start_cli(["run", "--out", str(out), "--samples", str(samples), "--plan", "single", "--no-live",
-                      "--clock", "realtime", "--rate", "5", *extra])
+                      "--clock", "realtime", "--rate", "5", *([] if figures else ["--no-figures"]), *extra])
 
 
 def wait_lines(path: Path, n: int, proc, timeout: float = 120.0) -> None:

@@ -270,9 +270,10 @@ def test_devices_list_read_watch_print_json_lines():
 # ------------------------------------------------------------------------------- hil field
 @pytest.fixture(scope="module")
 def field_run(tmp_path_factory):
-    """``hil field run --mock --samples 4 --json``: the printed summary and the folder."""
+    """``hil field run --mock --samples 4 --no-figures --json``: the printed summary and the folder."""
     folder = tmp_path_factory.mktemp("field") / "night"
-    res = hil("field", "run", "--mock", "--samples", 4, "--frames-every", 2, "--no-live", "--json", "--out", folder)
+    res = hil("field", "run", "--mock", "--samples", 4, "--frames-every", 2, "--no-live", "--no-figures", "--json",
+              "--out", folder)
     return one_object(res.stdout), folder
 
 
@@ -321,10 +322,15 @@ def test_field_run_prints_the_summary_with_its_numbers(field_run):
 def test_field_replay_and_report_print_the_same_summary(field_run, tmp_path):
     """``field replay`` with the session's own device re-solves the same frames to the same fixes
     (the same stars and least squares), so its summary's numbers are the run's; ``field report``
-    rebuilds the run's summary from its fix records."""
+    rebuilds the run's summary from its fix records, and draws the figures the run was told not to
+    (``--no-figures``)."""
     s, folder = field_run
+    assert s["figures"] == [] and "--no-figures" in s["figures_not_drawn"]
+    assert not list(folder.glob("fig*.png")) and f"figures: {s['figures_not_drawn']}" in (folder / "summary.txt").read_text()
     rep = one_object(hil("field", "report", folder, "--json").stdout)
     assert rep["per_fix"] == s["per_fix"] and rep["combined"] == s["combined"]
+    assert rep["figures"] == [str(folder / n) for n in ("fig9_position_error.png", "fig10_azimuth_error.png")]
+    assert "figures_not_drawn" not in rep and all(Path(p).read_bytes()[:4] == b"\x89PNG" for p in rep["figures"])
     again = one_object(hil("field", "replay", folder, "--out", tmp_path / "replay", "--json").stdout)
     assert Path(again["fixes_file"]) == tmp_path / "replay" / "fixes.jsonl"
     assert again == strict((tmp_path / "replay" / "summary.json").read_text())

@@ -77,7 +77,7 @@ def test_a_real_capture_refuses_the_twins_seed(tmp_path):
 def field_session(tmp_path_factory):
     out = tmp_path_factory.mktemp("mix") / "s"
     r = CliRunner().invoke(app, ["field", "run", "--mock", "--samples", "4", "--frames-every", "0", "--no-live",
-                                 "--out", str(out)])
+                                 "--no-figures", "--out", str(out)])
     assert r.exit_code == 0, r.output
     return out
 

@@ -25,7 +25,7 @@ N = 4
 def good(tmp_path_factory):
     """A field session of 4 samples (single position), solved and summarised."""
     out = tmp_path_factory.mktemp("corpus") / "good"
-    res = run_twin_session(out, seed=5, config=RunConfig(samples=N, plan="single", frame_every=0, frames="full"))
+    res = run_twin_session(out, seed=5, config=RunConfig(samples=N, plan="single", frame_every=0, frames="full", figures=False))
     assert res.solved == N
     return out
 

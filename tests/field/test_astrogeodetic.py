@@ -29,7 +29,7 @@ K_SIGMA = 4.0
 SAMPLES = 24  # four positions x 6
 CAPE = {"site": (-33.9, 18.4, 50.0), "true_dov": (-7.3, 4.1)}
 TROMSO = {"site": (69.65, 18.96, 100.0), "true_dov": (4.6, -9.2), "dov": (5.1, -8.0)}
-SMALL = ["--samples", str(SAMPLES), "--frames", "none", "--frames-every", "0", "--no-recording", "--no-live"]
+SMALL = ["--samples", str(SAMPLES), "--frames", "none", "--frames-every", "0", "--no-recording", "--no-live", "--no-figures"]
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +43,7 @@ def stations(tmp_path_factory):
                                  "--site", *map(str, CAPE["site"]), "--true-dov", *map(str, CAPE["true_dov"])] + SMALL)
     assert r.exit_code == 0, r.output
     tromso = root / "tromso"
-    run_twin_session(tromso, seed=8, config=RunConfig(samples=SAMPLES, frames="none", frame_every=0, recording=False),
+    run_twin_session(tromso, seed=8, config=RunConfig(samples=SAMPLES, frames="none", frame_every=0, recording=False, figures=False),
                      **TROMSO)
     return {"cape": (cape, CAPE), "tromso": (tromso, TROMSO)}
 

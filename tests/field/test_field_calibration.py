@@ -144,7 +144,7 @@ def test_a_nominal_night_replayed_with_the_calibration_is_the_calibrated_night(f
     # 12 samples: sample 7 has a double star (two catalogue stars 0.6 px apart) that the
     # calibrated device once took for a rival identification, so its tracking fell back to the
     # whole frame, which the nominal session's stamps do not hold (hil.identify.SAME_ATTITUDE_SIGMA)
-    config = RunConfig(samples=12, frame_every=0, recording=False)
+    config = RunConfig(samples=12, frame_every=0, recording=False, figures=False)
     run_twin_session(tmp_path / "nominal", seed=1, config=config)
     run_twin_session(tmp_path / "calibrated", seed=1, config=config, calibration=field_calibration.device_file)
     replay_session(tmp_path / "nominal", field_calibration.device_file, out=tmp_path / "replayed")

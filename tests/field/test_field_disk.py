@@ -123,10 +123,12 @@ class FaultyDisk:
 RUN_SAMPLES = 8
 
 
-def _run(out, *args):
-    """``hil field run`` in-process (the command's own handlers, exit code and messages)."""
+def _run(out, *args, figures=False):
+    """``hil field run`` in-process (the command's own handlers, exit code and messages); the
+    summary's figures only with ``figures`` (a write site of their own)."""
     r = CliRunner().invoke(field_app, ["run", "--out", str(out), "--samples", str(RUN_SAMPLES), "--plan", "single", "--no-live",
-                                       "--frames-every", "2", "--frames", "full", "--json", *args])
+                                       "--frames-every", "2", "--frames", "full", "--json",
+                                       *([] if figures else ["--no-figures"]), *args])
     assert "Traceback" not in r.output, r.output
     assert r.exception is None or isinstance(r.exception, SystemExit), repr(r.exception)
     return r
@@ -179,7 +181,7 @@ def test_a_writer_that_raises_anything_does_not_hang_the_run(tmp_path, monkeypat
         return real(path, img, mode)
 
     monkeypatch.setattr(runner, "write_png", broken)
-    res = run_twin_session(tmp_path / "s", seed=1, config=RunConfig(samples=12, plan="single", frames="full"))
+    res = run_twin_session(tmp_path / "s", seed=1, config=RunConfig(samples=12, plan="single", frames="full", figures=False))
     assert "an encoder bug" in res.stopped and res.exit_code() == EXIT_STOPPED
     assert check_records(tmp_path / "s")["lines"] == [0, 1]
 
@@ -203,7 +205,7 @@ def test_a_full_disk_at_every_write_site(tmp_path, monkeypatch, site):
     match, skip = SITES[site]
     disk = FaultyDisk(monkeypatch, match, errno.ENOSPC, skip=skip)
     out = tmp_path / "s"
-    r = _run(out)
+    r = _run(out, figures=site == "figures")
     assert disk.hits, f"the fault at {site} was never reached"
     assert r.exit_code == EXIT_STOPPED and "No space left on device" in r.stderr, r.output
     monkeypatch.undo()  # the disk has room again: what is there must be readable as it is

@@ -30,7 +30,7 @@ from hil.resolve import Resolver
 from hil.session import JsonLines
 from hil.solve import Solver
 
-CONFIG = dict(plan="single", frame_every=2, frames="full")  # every frame a PNG: the frame writes are tested
+CONFIG = dict(plan="single", frame_every=2, frames="full", figures=False)  # every frame a PNG: the frame writes are tested
 
 
 @pytest.fixture(scope="module")
@@ -194,7 +194,7 @@ def test_signals_at_random_moments(tmp_path, solver, late_signals, seed):
 def test_signals_through_the_command(tmp_path, case):
     rng = random.Random(case)
     out = tmp_path / "s"
-    proc = start_realtime(out, 500)
+    proc = start_realtime(out, 500, figures=True)  # a signal may land while they are drawn
     sig = signal.SIGTERM if case == "SIGTERM" else signal.SIGINT
     times = int(case[-1]) if "x" in case else 1
     try:
@@ -216,7 +216,7 @@ def test_signals_through_the_command(tmp_path, case):
         held = check_records(out, killed=True, recording_lag=8)
         from field.summary import write_summary
 
-        s = write_summary(out)
+        s = write_summary(out, figures=False)
         assert s["samples_recorded"] == len(held["lines"]) and s["fix_records"] == len(held["fixes"])
         return
     # Three SIGINTs sent 0-50 ms apart may reach the handler as two (or one): Python runs a

@@ -42,7 +42,7 @@ def test_calibrated_four_position_session_meets_the_headline_accuracy(tmp_path, 
     out = tmp_path / "night"
     # the suite's plan: the head calibrated on the pillar (conftest), then the defaults but the
     # number of samples: four positions, the paper's world
-    res = run_twin_session(out, seed=1, calibration=field_calibration.device_file, config=RunConfig(samples=n))
+    res = run_twin_session(out, seed=1, calibration=field_calibration.device_file, config=RunConfig(samples=n, figures=False))
     assert res.recorded == n and res.solved >= 0.995 * n and res.exit_code() == 0  # <= 0.5 % unsolved
     check_summary(out, check_records(out))
     rec = read_recording(out / "session.rrd")
@@ -73,7 +73,7 @@ def test_calibrated_four_position_session_meets_the_headline_accuracy(tmp_path, 
 def test_recording_holds_frames_stars_residuals_and_device_log(tmp_path):
     out = tmp_path / "r"
     res = run_twin_session(out, seed=2, faults=Faults(timeout_every={"met": 5}),
-                           config=RunConfig(samples=12, plan="single", frame_every=1))
+                           config=RunConfig(samples=12, plan="single", frame_every=1, figures=False))
     rec = read_recording(out / "session.rrd")
     assert_recording_matches(out, rec)
     for cam in ("cam0", "cam1", "cam2"):
@@ -124,7 +124,7 @@ def test_killed_process_leaves_whole_lines_and_a_readable_recording(tmp_path):
     # what the report makes of it: only what reached disk, nothing counted that did not
     from field.summary import write_summary
 
-    s = write_summary(out)
+    s = write_summary(out, figures=False)
     assert s["samples_recorded"] == len(held["lines"]) and s["fix_records"] == len(held["fixes"])
     assert s["records"]["recording"]["samples"] == len(held["recording"])
 
@@ -163,7 +163,7 @@ def test_recording_cut_anywhere_reads_up_to_its_last_complete_message(tmp_path):
     # a kill -9 or a full disk cuts session.rrd at any byte; rerun's reader refuses such a file,
     # so read_recording reads it up to its last complete message. The reference for a cut at c:
     # the same file cut at the last message boundary <= c, which rerun's reader opens as it is
-    res = run_twin_session(tmp_path / "r", seed=4, config=RunConfig(samples=16, plan="single", frame_every=3))
+    res = run_twin_session(tmp_path / "r", seed=4, config=RunConfig(samples=16, plan="single", frame_every=3, figures=False))
     assert res.recorded == 16
     data = (tmp_path / "r" / "session.rrd").read_bytes()
     full = _cut_reads(data, len(data), tmp_path)

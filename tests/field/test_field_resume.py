@@ -60,7 +60,7 @@ def test_overwrite_then_kill_leaves_nothing_of_the_old_session(tmp_path):
 def test_plain_overwrite_with_fewer_samples(tmp_path):
     out = tmp_path / "s"
     _old_session(out, samples=9)
-    res = run_twin_session(out, seed=3, config=RunConfig(samples=4, plan="single", overwrite=True))
+    res = run_twin_session(out, seed=3, config=RunConfig(samples=4, plan="single", overwrite=True, figures=False))
     held = check_records(out)  # no stale frames of samples 4-8, one recording
     check_summary(out, held)
     assert held["lines"] == [0, 1, 2, 3] and not (out / "replay").exists()
@@ -75,10 +75,10 @@ def test_resume_after_ctrl_c_continues_the_plan(tmp_path):
 
     out = tmp_path / "s"
     first = run_twin_session(out, seed=1, on_sample=interrupt,
-                             config=RunConfig(samples=24, plan="four-position", frame_every=3))
+                             config=RunConfig(samples=24, plan="four-position", frame_every=3, figures=False))
     n1 = first.recorded
     assert first.interrupted and 8 <= n1 < 24
-    res = resume_twin_session(out)
+    res = resume_twin_session(out, config=RunConfig(figures=False))
     assert res.first_sample == n1 and res.recorded == 24 - n1 and res.exit_code() == 0
     held = check_records(out)  # two recording segments, together every sample once
     s = check_summary(out, held)
@@ -108,7 +108,7 @@ def test_resume_after_a_kill_through_the_command(tmp_path):
     (out / "frames" / f"{n:06d}_cam0.png").write_bytes(b"\x89PNG\r\n\x1a\n")
     with open(out / "fixes.jsonl", "a") as f:
         f.write(json.dumps({"sample": n + 1, "utc": None, "ok": False, "reason": "x"}) + "\n")
-    proc = start_cli(["run", "--resume", str(out), "--no-live", "--json"])
+    proc = start_cli(["run", "--resume", str(out), "--no-live", "--no-figures", "--json"])
     stdout, stderr = proc.communicate(timeout=280)
     err = stderr.decode()
     assert proc.returncode == 0, err
@@ -121,7 +121,7 @@ def test_resume_after_a_kill_through_the_command(tmp_path):
 
 def test_resume_refuses_what_it_cannot_continue(tmp_path):
     out = tmp_path / "s"
-    run_twin_session(out, seed=1, config=RunConfig(samples=3, plan="single", frame_every=0))
+    run_twin_session(out, seed=1, config=RunConfig(samples=3, plan="single", frame_every=0, figures=False))
     runner = CliRunner()
     r = runner.invoke(field_app, ["run", "--resume", str(out), "--no-live"])
     assert r.exit_code == EXIT_BAD_INPUT and "nothing to resume" in r.output

@@ -251,10 +251,23 @@ def test_report_rebuilds_the_same_summary(session, tmp_path):
     assert r.exit_code == 2 and "not a session folder" in r.output
 
 
+def test_a_summary_without_figures_has_the_same_numbers(session, tmp_path):
+    """``figures=False`` (``hil field run --no-figures``): no PNG is drawn, summary.json and the
+    table say so, and every number is the one of the summary with its figures."""
+    out, s = session
+    bare = write_summary(out, dest=tmp_path, figures=False)
+    assert bare["figures"] == [] and "--no-figures" in bare["figures_not_drawn"] and not list(tmp_path.glob("*.png"))
+    written, drawn = (json.loads((d / "summary.json").read_text()) for d in (tmp_path, out))
+    assert written["figures_not_drawn"] == bare["figures_not_drawn"] and drawn["figures"]
+    assert {k: v for k, v in written.items() if k not in ("figures", "figures_not_drawn")} == \
+        {k: v for k, v in drawn.items() if k != "figures"}
+    assert f"figures: {bare['figures_not_drawn']}" in (tmp_path / "summary.txt").read_text()
+
+
 def test_single_position_plan_lands_in_the_papers_range(tmp_path):
     # the paper's plan on the paper's world: 163 m / 3.5" fixed (test above) plus each fix's own
     # error (tilt noise 1.14" per axis, centroids): the paper's range for M, 160-190 m and 3-8"
-    res = run_twin_session(tmp_path / "p", seed=1, config=RunConfig(samples=150, plan="single", frame_every=0))
+    res = run_twin_session(tmp_path / "p", seed=1, config=RunConfig(samples=150, plan="single", frame_every=0, figures=False))
     pf = res.summary["per_fix"]["overall"]
     assert 160.0 <= pf["geodetic_position_m"]["mean"] <= 190.0
     assert 3.0 <= pf["geodetic_azimuth_arcsec"]["mean"] <= 8.0
@@ -280,7 +293,7 @@ def test_device_failures_are_recorded_counted_and_recovered(tmp_path):
     # every 71st inclinometer read (10 reads a sample), every 9th trigger of cam1, every 11th met read
     faults = Faults(timeout_every={"inclinometer": 71, "cam1": 9, "met": 11})
     n = 30
-    res = run_twin_session(tmp_path / "f", seed=2, faults=faults, config=RunConfig(samples=n, plan="reversal"))
+    res = run_twin_session(tmp_path / "f", seed=2, faults=faults, config=RunConfig(samples=n, plan="reversal", figures=False))
     # expected from the counters: a failed read is left out of the sample's average of 10
     # (drivers.base.Inclinometer.read_average), which keeps the other 9
     incl = {(c - 1) // 10 for c in range(71, 10 * n + 1, 71)}
@@ -344,7 +357,7 @@ def test_failing_serial_inclinometer_through_the_emulator(tmp_path):
     try:
         res = run_session(devices, tmp_path / "e", device=twin.nominal, site=twin.site_info(),
                           reference=twin.reference_info(), truth_source=twin,
-                          config=RunConfig(samples=16, plan="single", tilt_reads=2))
+                          config=RunConfig(samples=16, plan="single", tilt_reads=2, figures=False))
     finally:
         inc.close()
         se.unregister("field-incl")
@@ -365,7 +378,7 @@ def test_ctrl_c_ends_cleanly_with_a_summary(tmp_path):
         if line["sample"] == 11:
             raise KeyboardInterrupt
 
-    res = run_twin_session(tmp_path / "c", seed=1, on_sample=interrupt, config=RunConfig(samples=200, plan="single"))
+    res = run_twin_session(tmp_path / "c", seed=1, on_sample=interrupt, config=RunConfig(samples=200, plan="single", figures=False))
     assert res.interrupted and res.stopped.startswith("interrupted")
     lines = (tmp_path / "c" / "samples.jsonl").read_text().splitlines()
     # the samples already taken are written (queue of 6) and every line is whole
@@ -395,7 +408,7 @@ def test_disk_filling_up_stops_the_run_with_what_was_recorded_intact(tmp_path):
         calls["n"] += 1
         return type("U", (), {"free": 64 * 2**20 + per_sample * (40 - calls["n"]) if calls["n"] > 1 else 10**12})()
 
-    res = run_twin_session(tmp_path / "d", seed=1, disk_usage=shrinking, config=RunConfig(samples=60, plan="single"))
+    res = run_twin_session(tmp_path / "d", seed=1, disk_usage=shrinking, config=RunConfig(samples=60, plan="single", figures=False))
     assert "disk nearly full" in res.stopped
     lines = [json.loads(t) for t in (tmp_path / "d" / "samples.jsonl").read_text().splitlines()]
     # the writer's k-th check sees 40 - (k + 1) samples of room above the reserve: it writes while

@@ -30,7 +30,7 @@ def nights(tmp_path_factory):
     for policy in ("full", "stamps", "none"):
         folder = root / policy
         run_twin_session(folder, seed=3, config=RunConfig(samples=N, frames=policy, full_every=FULL_EVERY,
-                                                          recording=False))
+                                                          recording=False, figures=False))
         out[policy] = folder
     return out
 

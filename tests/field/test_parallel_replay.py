@@ -33,9 +33,9 @@ def _text(record: dict) -> str:
 def nights(tmp_path_factory):
     root = tmp_path_factory.mktemp("nights")
     a, b = root / "night-01", root / "night-02"
-    run_twin_session(a, seed=1, config=RunConfig(samples=85, recording=False, frame_png="stored"))
+    run_twin_session(a, seed=1, config=RunConfig(samples=85, recording=False, frame_png="stored", figures=False))
     run_twin_session(b, seed=2, faults=Faults(timeout_every={"inclinometer": 71, "cam1": 9}),
-                     config=RunConfig(samples=45, plan="reversal", recording=False, frame_png="stored"))
+                     config=RunConfig(samples=45, plan="reversal", recording=False, frame_png="stored", figures=False))
     for line in (b / "samples.jsonl").read_text().splitlines():  # the samples about a boundary lost
         rec = json.loads(line)
         if rec["sample"] in (19, 20, 39):
