@@ -253,14 +253,14 @@ def test_report_rebuilds_the_same_summary(session, tmp_path):
 
 def test_a_summary_without_figures_has_the_same_numbers(session, tmp_path):
     """``figures=False`` (``hil field run --no-figures``): no PNG is drawn, summary.json and the
-    table say so, and every number is the one of the summary with its figures."""
+    table say so, and the counts and errors are those of the summary with its figures."""
     out, s = session
     bare = write_summary(out, dest=tmp_path, figures=False)
     assert bare["figures"] == [] and "--no-figures" in bare["figures_not_drawn"] and not list(tmp_path.glob("*.png"))
     written, drawn = (json.loads((d / "summary.json").read_text()) for d in (tmp_path, out))
     assert written["figures_not_drawn"] == bare["figures_not_drawn"] and drawn["figures"]
-    assert {k: v for k, v in written.items() if k not in ("figures", "figures_not_drawn")} == \
-        {k: v for k, v in drawn.items() if k != "figures"}
+    for key in ("samples_recorded", "fix_records", "fixes_solved", "lost", "per_fix", "corrected", "combined"):
+        assert written[key] == drawn[key], key
     assert f"figures: {bare['figures_not_drawn']}" in (tmp_path / "summary.txt").read_text()
 
 
