@@ -47,7 +47,7 @@ def honesty_session(folder, seed: int, samples: int, calibrated: bool = False) -
             calibrate_field_head(night, seed=seed, crossval=False, report=False)
         calibration = night / "calibrated.toml"
     run_twin_session(folder, seed=seed, calibration=calibration,
-                     config=RunConfig(samples=samples, recording=False, frame_every=0, frames="none"))
+                     config=RunConfig(samples=samples, recording=False, frame_every=0, frames="none", figures=False))
     return folder
 
 

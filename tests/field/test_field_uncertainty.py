@@ -184,19 +184,19 @@ def test_combined_sigma_is_honest_when_the_calibration_acts_through_unequal_star
 
 #: The twin sessions of the honesty test below: seeds, samples (4 positions x 3) and the total
 #: false-failure rate of its band over the three components.
-HONESTY_SEEDS, HONESTY_SAMPLES, HONESTY_FALSE_RATE = tuple(range(1, 11)), 12, 1e-3
+HONESTY_SEEDS, HONESTY_SAMPLES, HONESTY_FALSE_RATE = tuple(range(1, 26)), 12, 1e-3
 
 
-@pytest.mark.slow   # ten small twin sessions: about 29 s of CPU
+@pytest.mark.slow   # 25 small twin sessions without figures: about 19 s of CPU
 def test_the_stated_sigma_is_honest_over_seeds_of_the_twin(tmp_path):
-    """Over twin sessions of seeds 1-10 (field.honesty: the paper's field twin, four positions x
-    3 samples, nominal device, no frames, no recording), the std of the true error divided by
-    the stated sigma (latitude, longitude, azimuth at turntable 0) is in 1 +- k / sqrt(2 (n - 1)):
-    honest ratios are unit normals, (n - 1) s^2 is chi-square with n - 1 dof, and k = 3.594
-    makes the exact false-failure rate 1e-3 over the three components (field.honesty.band_k),
-    band [0.15, 1.85] for n = 10. Measured: 1.12, 0.73, 0.93. With 10 seeds the band catches a
-    sigma wrong by a factor of about 2; benchmarks/sigma_honesty.py runs 30 or 60 seeds (4 x 3
-    samples, seeds 1-30: 0.90, 0.87, 1.05)."""
+    """Over twin sessions of seeds 1-25 (field.honesty: the paper's field twin, four positions x
+    3 samples, nominal device, no frames, no recording, no figures), the std of the true error
+    divided by the stated sigma (latitude, longitude, azimuth at turntable 0) is in
+    1 +- k / sqrt(2 (n - 1)): honest ratios are unit normals, (n - 1) s^2 is chi-square with
+    n - 1 dof, and k = 3.594 makes the exact false-failure rate 1e-3 over the three components
+    (field.honesty.band_k), band [0.48, 1.52] for n = 25. Measured: 0.95, 0.76, 1.07. With 25
+    seeds the band catches a sigma wrong by a factor of about 1.5 or more; benchmarks/sigma_honesty.py
+    runs 30 or 60 seeds (4 x 3 samples, seeds 1-30: 0.90, 0.87, 1.05)."""
     from field.honesty import band_false_rate, band_k, honesty_session, normalised_ratios, std_band
 
     n = len(HONESTY_SEEDS)
