@@ -11,7 +11,7 @@ times in ms:
 * full frame, one frame a call: :func:`hil.centroid.extract_centroids`, per frame;
 * full frame, three frames a call: :func:`hil.centroid.extract_centroids_many` (as the solver
   calls it), per frame;
-* tetra3rs's ``extract_centroids(threads=1)`` on the same frame (issue 17's peer; the optional
+* tetra3rs's ``extract_centroids(threads=1)`` on the same frame (the peer it is measured against; the optional
   ``bench`` extra);
 * tracking, three frames a call: :func:`hil.centroid.extract_centroids_near_many` with the 12
   brightest rendered stars of each camera as predictions, moved by 0.5 px, radius 19 px (what

@@ -60,8 +60,8 @@ TRACK_OFFSET_DEG = 0.1
 TRACK_STEP_DEG = 0.003  # the last fix, 1 s earlier: the head has not moved
 OUR_TOL_ARCSEC = 60.0
 CENTRE_TOL_DEG = 0.1
-TARGET_TRACK_MS = 5.0   # issue 17: tracking median <= 5 ms for three frames
-TARGET_LIS_MS = 15.0    # issue 17: lost-in-space median <= 15 ms
+TARGET_TRACK_MS = 5.0   # target: tracking median <= 5 ms of CPU for three frames
+TARGET_LIS_MS = 15.0    # target: lost-in-space median <= 15 ms of CPU
 STAGES = ("centroids", "apparent", "identify", "wahba")  # the solver's Fix.timings_ms stages
 
 

@@ -38,7 +38,7 @@ def test_the_ratio_thresholds_are_the_chi_square_quantiles():
 
 
 def test_the_four_position_capture_fails_on_cross_validation():
-    """The 4 x 8 capture of issue 16 (ratios 3.4-4.0) FAILs, and the reason names the camera and
+    """A 4 x 8 capture with cross-validation ratios of 3.4-4.0 (as an operator once met) FAILs, and the reason names the camera and
     the ratio; a ratio between the two limits WARNs."""
     v = judge(synthetic_fit(ratios=(3.4, 4.0, 3.7), positions=4))
     assert v.level == "FAIL"

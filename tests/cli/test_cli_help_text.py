@@ -18,7 +18,8 @@ BRACKETED = re.compile(r"\[[a-z_]+\]")
 
 
 def test_the_tables_named_in_help_texts_exist():
-    """The commands whose help names the device file's tables (the cases of issue 16) are there."""
+    """The commands whose help names the device file's tables (the ones Rich's markup used to
+    swallow: [connections], [turntable], [limits]) are there."""
     words = {w for _, cmd in all_commands(app) for p in cmd.params for w in BRACKETED.findall(getattr(p, "help", "") or "")}
     assert {"[connections]", "[turntable]", "[limits]"} <= words
 
